@@ -1,0 +1,66 @@
+"""Per-instance report of a batched QP solve, shared by every backend."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor
+
+SOLVED = 0
+"""Solved to tolerance (and, for the native backend, polished on the active set)."""
+RELAXED = 1
+"""Infeasible: the returned point minimises the elastic (ℓ1-slack) relaxation."""
+FAILED = 2
+"""No reliable solution: the returned point is finite but must not be trusted."""
+STATUS_NAMES = {SOLVED: "solved", RELAXED: "infeasible_relaxed", FAILED: "failed"}
+
+
+@dataclass
+class QPInfo:
+    """What a :class:`~bilevel.QPLayer` reports per instance (all tensors lead with B).
+
+    ``active`` marks inequality rows treated as binding (strongly active rows, plus the
+    rows an elastic solution holds exactly tight); ``duals`` are their multipliers λ ≥ 0.
+    """
+
+    status: Tensor  # (B,) int64, SOLVED / RELAXED / FAILED
+    iterations: Tensor  # (B,) int64
+    primal_residual: Tensor  # (B,) max constraint violation of the returned z
+    dual_residual: Tensor  # (B,) ‖Qz + q + Gᵀλ + Aᵀν‖∞
+    active: Tensor  # (B, m) bool
+    duals: Tensor  # (B, m) λ
+    eq_duals: Tensor | None = None  # (B, p) ν
+    polished: Tensor | None = None  # (B,) bool, native backend only
+
+    @property
+    def solved(self) -> Tensor:
+        return self.status == SOLVED
+
+    def counts(self) -> dict[str, int]:
+        """Number of instances per status name, for logs."""
+        return {name: int((self.status == code).sum()) for code, name in STATUS_NAMES.items()}
+
+    def index(self, idx: Tensor) -> QPInfo:
+        """The report restricted to a subset of the batch."""
+        def pick(x: Tensor | None) -> Tensor | None:
+            return None if x is None else x[idx]
+
+        return QPInfo(
+            *(pick(getattr(self, f)) for f in (
+                "status", "iterations", "primal_residual", "dual_residual", "active", "duals",
+                "eq_duals", "polished",
+            ))
+        )
+
+    @staticmethod
+    def empty_like(batch: int, m: int, device: torch.device, dtype: torch.dtype) -> QPInfo:
+        zeros = torch.zeros(batch, dtype=dtype, device=device)
+        return QPInfo(
+            status=torch.zeros(batch, dtype=torch.long, device=device),
+            iterations=torch.zeros(batch, dtype=torch.long, device=device),
+            primal_residual=zeros,
+            dual_residual=zeros.clone(),
+            active=torch.zeros(batch, m, dtype=torch.bool, device=device),
+            duals=torch.zeros(batch, m, dtype=dtype, device=device),
+        )

@@ -1,0 +1,519 @@
+"""The native backend: a batched QP solver in torch for many tiny dense QPs.
+
+Why hand-written: the lower levels here have ≈5 variables and ≈20–30 rows, solved for
+thousands of environments per step. General solvers (and cvxpylayers around them) pay a
+per-instance Python/C boundary cost that dwarfs the arithmetic; here every instance of
+the batch advances together through the same small tensor operations.
+
+Algorithm, per batch:
+
+1. **Mehrotra predictor–corrector interior point** on ``Gz + s = h, s ≥ 0, Az = b`` with
+   the normal equations reduced to the n×n matrix ``Q + Gᵀ diag(λ/s) G`` (batched
+   Cholesky; a p×p Schur complement for equality rows). Converged instances are frozen.
+2. **Active-set polish**: rows with ``λ > s`` are taken as binding and the equality-
+   constrained KKT system on those rows is solved directly (LU, small regularisation
+   plus iterative refinement so degenerate active sets still solve). The polished point
+   is accepted when it is primal feasible and its multipliers are non-negative; it is
+   then exact to rounding, not just to the interior-point tolerance.
+3. **Elastic fallback**: instances the interior point could not solve are re-solved as
+   ``min ½zᵀQz + qᵀz + ρ·Σ max(0, Gz − h)`` (ℓ1 slacks), and flagged ``RELAXED`` when
+   the slacks are non-zero. Nothing raises for the batch; hopeless instances are flagged
+   ``FAILED`` and get zero gradients.
+
+Backward (implicit differentiation): the KKT system of step 2 at the solution,
+``[Q Aᵀ Cᵀ; A 0 0; C 0 0] [z; ν; μ] = [−q′; b; d]`` with C the binding rows, is
+differentiated; one adjoint solve with the same factorisation gives every gradient.
+
+Convention at degenerate points: a *weakly active* row (tight, λ = 0) is classified by
+the interior point's ``λ > s`` test at its final iterate and then treated as either fully
+binding or free. Both choices give the Jacobian of one of the adjacent smooth pieces of
+the solution map, i.e. an element of its B-subdifferential; which one is not specified.
+For an elastic solution, violated rows enter with their fixed multiplier ρ (through
+``q′ = q + ρ Σ_viol Gᵢ``) and exactly tight rows as binding rows.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+
+import torch
+from torch import Tensor
+
+from .info import FAILED, RELAXED, SOLVED, QPInfo
+from .qp import QP
+
+
+@dataclass(frozen=True)
+class NativeOptions:
+    """Solver settings. ``None`` tolerances pick a dtype-appropriate default."""
+
+    max_iter: int = 40
+    tol: float | None = None  # interior-point stopping tolerance (relative)
+    elastic_penalty: float = 1e3  # ρ of the ℓ1 relaxation, scaled by (1 + ‖q‖∞)
+    polish: bool = True
+    regularization: float | None = None  # δ of the KKT regularisation (relative)
+    refine_steps: int = 3
+
+    def resolved_tol(self, dtype: torch.dtype) -> float:
+        if self.tol is not None:
+            return self.tol
+        return 1e-9 if dtype == torch.float64 else 1e-5
+
+    def resolved_delta(self, dtype: torch.dtype) -> float:
+        if self.regularization is not None:
+            return self.regularization
+        return 1e-11 if dtype == torch.float64 else 1e-6
+
+
+def _mv(M: Tensor, v: Tensor) -> Tensor:
+    return (M @ v.unsqueeze(-1)).squeeze(-1)
+
+
+def _mtv(M: Tensor, v: Tensor) -> Tensor:
+    return (M.transpose(-1, -2) @ v.unsqueeze(-1)).squeeze(-1)
+
+
+def _safe_cholesky(H: Tensor) -> Tensor:
+    """Batched Cholesky that never raises: failing instances get a growing ridge."""
+    L, info = torch.linalg.cholesky_ex(H)
+    if bool((info != 0).any()):
+        scale = H.diagonal(dim1=-2, dim2=-1).abs().amax(-1).clamp_min(1.0)
+        eye = torch.eye(H.shape[-1], dtype=H.dtype, device=H.device)
+        for ridge in (1e-12, 1e-8, 1e-4, 1.0):
+            bad = info != 0
+            H = torch.where(bad[:, None, None], H + (ridge * scale)[:, None, None] * eye, H)
+            L, info = torch.linalg.cholesky_ex(H)
+            if not bool((info != 0).any()):
+                break
+        L = torch.where((info != 0)[:, None, None], eye.expand_as(L), L)
+    return L
+
+
+class _Newton:
+    """Factorised reduced KKT system ``[H Aᵀ; A 0]`` for one interior-point iteration."""
+
+    def __init__(self, H: Tensor, A: Tensor | None) -> None:
+        self.L = _safe_cholesky(H)
+        self.A = A
+        if A is not None:
+            self.HAt = torch.cholesky_solve(A.transpose(-1, -2), self.L)  # (B, n, p)
+            self.SL = _safe_cholesky(A @ self.HAt)
+
+    def solve(self, r1: Tensor, r2: Tensor | None) -> tuple[Tensor, Tensor | None]:
+        """Solve ``H dz + Aᵀ dν = r1, A dz = r2``."""
+        Hr = torch.cholesky_solve(r1.unsqueeze(-1), self.L).squeeze(-1)
+        if self.A is None:
+            return Hr, None
+        dnu = torch.cholesky_solve((_mv(self.A, Hr) - r2).unsqueeze(-1), self.SL).squeeze(-1)
+        return Hr - _mv(self.HAt, dnu), dnu
+
+
+def _max_step(x: Tensor, dx: Tensor) -> Tensor:
+    """Largest α ∈ (0, 1] with x + α dx ≥ 0 (per instance)."""
+    ratio = torch.where(dx < 0, -x / dx.clamp(max=-1e-300), torch.full_like(x, float("inf")))
+    return ratio.amin(-1).clamp(max=1.0)
+
+
+def _direction(
+    newton: _Newton, G: Tensor, r_d: Tensor, r_in: Tensor, w: Tensor, s: Tensor,
+    r2: Tensor | None, r_c: Tensor,
+) -> tuple[Tensor, Tensor, Tensor, Tensor | None]:
+    """Newton direction for complementarity target ``s∘λ = s∘λ − r_c`` (reduced form)."""
+    rhs = -r_d - _mtv(G, w * r_in - r_c / s)
+    dz, dnu = newton.solve(rhs, r2)
+    Gdz = _mv(G, dz)
+    dlam = w * (r_in + Gdz) - r_c / s
+    ds = -r_in - Gdz
+    return dz, ds, dlam, dnu
+
+
+@dataclass
+class _IPMResult:
+    z: Tensor
+    s: Tensor
+    lam: Tensor
+    nu: Tensor | None
+    iterations: Tensor
+    converged: Tensor
+
+
+def interior_point(
+    Q: Tensor, q: Tensor, G: Tensor, h: Tensor, A: Tensor | None, b: Tensor | None,
+    tol: float, max_iter: int,
+) -> _IPMResult:
+    """Mehrotra predictor–corrector on fully expanded (B, …) data; never raises."""
+    B, m = h.shape
+    eta = 0.99
+    scale_d = 1.0 + q.abs().amax(-1)
+    scale_p = 1.0 + h.abs().amax(-1)
+    if b is not None:
+        scale_p = torch.maximum(scale_p, 1.0 + b.abs().amax(-1))
+    # Start: the minimiser of the objective plus ½‖Gz − h‖², slacks pushed inside.
+    newton = _Newton(Q + G.transpose(-1, -2) @ G, A)
+    z, nu = newton.solve(-q + _mtv(G, h), None if b is None else b)
+    s = (h - _mv(G, z)).clamp_min(1.0)
+    lam = torch.ones_like(s)
+    if nu is None and A is not None:
+        nu = torch.zeros_like(b)
+    done = torch.zeros(B, dtype=torch.bool, device=h.device)
+    iters = torch.zeros(B, dtype=torch.long, device=h.device)
+    for _ in range(max_iter):
+        r_d = _mv(Q, z) + q + _mtv(G, lam)
+        if A is not None:
+            r_d = r_d + _mtv(A, nu)
+            r_eq = _mv(A, z) - b
+        r_in = _mv(G, z) + s - h
+        mu = (s * lam).sum(-1) / m
+        res_p = r_in.abs().amax(-1)
+        if A is not None:
+            res_p = torch.maximum(res_p, r_eq.abs().amax(-1))
+        ok = (
+            (r_d.abs().amax(-1) <= tol * scale_d)
+            & (res_p <= tol * scale_p)
+            & ((s * lam).amax(-1) <= tol * torch.maximum(scale_d, scale_p))
+        )
+        ok = ok & torch.isfinite(z).all(-1)
+        done = done | ok
+        if bool(done.all()):
+            break
+        iters = iters + (~done).long()
+        w = lam / s
+        newton = _Newton(Q + G.transpose(-1, -2) @ (w.unsqueeze(-1) * G), A)
+        r2 = None if A is None else -r_eq
+
+        # Predictor (affine scaling), then corrector with Mehrotra's centring.
+        dz, ds, dlam, dnu = _direction(newton, G, r_d, r_in, w, s, r2, s * lam)
+        a_aff = torch.minimum(_max_step(s, ds), _max_step(lam, dlam))
+        mu_aff = ((s + a_aff[:, None] * ds) * (lam + a_aff[:, None] * dlam)).sum(-1) / m
+        sigma = (mu_aff / mu.clamp_min(1e-300)).clamp(0.0, 1.0) ** 3
+        r_c = s * lam + ds * dlam - (sigma * mu)[:, None]
+        dz, ds, dlam, dnu = _direction(newton, G, r_d, r_in, w, s, r2, r_c)
+        alpha = eta * torch.minimum(_max_step(s, ds), _max_step(lam, dlam))
+        alpha = torch.where(done, torch.zeros_like(alpha), alpha)
+        # Frozen (converged) instances keep their iterate even if the step went bad.
+        step_ok = torch.isfinite(dz).all(-1) & torch.isfinite(ds).all(-1)
+        step_ok = step_ok & torch.isfinite(dlam).all(-1)
+        alpha = torch.where(step_ok, alpha, torch.zeros_like(alpha))
+        a = alpha[:, None]
+        z = z + a * torch.nan_to_num(dz)
+        s = s + a * torch.nan_to_num(ds)
+        lam = lam + a * torch.nan_to_num(dlam)
+        if A is not None:
+            nu = nu + a * torch.nan_to_num(dnu)
+        s = s.clamp_min(1e-300)
+        lam = lam.clamp_min(1e-300)
+    return _IPMResult(z, s, lam, nu, iters, done)
+
+
+@dataclass
+class KKTFactor:
+    """The binding-set KKT system at a solution, factorised for the backward pass."""
+
+    LU: Tensor
+    pivots: Tensor
+    K0: Tensor  # unregularised KKT matrix (for iterative refinement)
+    idx: Tensor  # (B, k) indices of binding inequality rows (padded)
+    mask: Tensor  # (B, k) which entries of idx are real
+    n: int
+    p: int
+
+    def solve(self, rhs: Tensor, steps: int) -> Tensor:
+        x = torch.linalg.lu_solve(self.LU, self.pivots, rhs.unsqueeze(-1))
+        for _ in range(steps):
+            r = rhs.unsqueeze(-1) - self.K0 @ x
+            x = x + torch.linalg.lu_solve(self.LU, self.pivots, r)
+        return x.squeeze(-1)
+
+
+def binding_kkt(
+    Q: Tensor, G: Tensor, A: Tensor | None, active: Tensor, delta: float
+) -> KKTFactor:
+    """Assemble and factor ``[Q Aᵀ Cᵀ; A −δI 0; C 0 −δI]`` on the binding rows only.
+
+    The binding rows are gathered into a compact, padded block of width k = the largest
+    binding count in the batch; padding rows carry an identity so their multipliers are 0.
+    """
+    B, m, n = G.shape
+    p = 0 if A is None else A.shape[1]
+    k = int(active.sum(-1).max()) if m > 0 else 0
+    order = torch.argsort((~active).to(torch.int8), dim=-1, stable=True)[:, :k]
+    mask = torch.gather(active, 1, order)
+    C = torch.gather(G, 1, order.unsqueeze(-1).expand(B, k, n)) * mask.unsqueeze(-1)
+    N = n + p + k
+    K0 = torch.zeros(B, N, N, dtype=G.dtype, device=G.device)
+    K0[:, :n, :n] = Q
+    if p:
+        K0[:, n : n + p, :n] = A
+        K0[:, :n, n : n + p] = A.transpose(-1, -2)
+    K0[:, n + p :, :n] = C
+    K0[:, :n, n + p :] = C.transpose(-1, -2)
+    pad = (~mask).to(G.dtype)
+    K0[:, n + p :, n + p :] = torch.diag_embed(pad)
+    scale = Q.diagonal(dim1=-2, dim2=-1).abs().amax(-1).clamp_min(1.0)
+    reg = torch.zeros(B, N, dtype=G.dtype, device=G.device)
+    reg[:, n:] = -delta * scale[:, None]
+    reg[:, n + p :] = reg[:, n + p :] * mask
+    K = K0 + torch.diag_embed(reg)
+    LU, pivots, _ = torch.linalg.lu_factor_ex(K)
+    return KKTFactor(LU, pivots, K0, order, mask, n, p)
+
+
+def _binding_solve(
+    factor: KKTFactor, q_eff: Tensor, h: Tensor, b: Tensor | None, steps: int
+) -> tuple[Tensor, Tensor | None, Tensor]:
+    """z, ν and the compact multipliers μ of the binding-set KKT system."""
+    n, p = factor.n, factor.p
+    d = torch.gather(h, 1, factor.idx) * factor.mask
+    parts = [-q_eff] + ([b] if p else []) + [d]
+    x = factor.solve(torch.cat(parts, -1), steps)
+    z = x[:, :n]
+    nu = x[:, n : n + p] if p else None
+    return z, nu, x[:, n + p :]
+
+
+@dataclass
+class NativeSolution:
+    z: Tensor
+    info: QPInfo
+    factor: KKTFactor
+    mu: Tensor  # compact multipliers of the binding rows (B, k)
+    nu: Tensor | None
+    violated: Tensor  # (B, m) rows carried at fixed multiplier rho (elastic)
+    rho: Tensor  # (B,)
+
+    def to(self, dtype: torch.dtype) -> NativeSolution:
+        """The solution in another dtype (the factorisation stays in float64)."""
+        info = self.info
+        cast = {f: getattr(info, f).to(dtype) for f in (
+            "primal_residual", "dual_residual", "duals")}
+        if info.eq_duals is not None:
+            cast["eq_duals"] = info.eq_duals.to(dtype)
+        info = replace(info, **cast)
+        nu = None if self.nu is None else self.nu.to(dtype)
+        return replace(self, z=self.z.to(dtype), info=info, nu=nu)
+
+
+def _elastic(
+    qp: QP, idx: Tensor, tol: float, max_iter: int, rho: Tensor
+) -> tuple[_IPMResult, Tensor]:
+    """Interior point on the ℓ1-relaxed problem of a subset; returns it and the slacks."""
+    Q, q, G, h = qp.Q[idx], qp.q[idx], qp.G[idx], qp.h[idx]
+    A = None if qp.A is None else qp.A[idx]
+    b = None if qp.b is None else qp.b[idx]
+    B, m, n = G.shape
+    eye = torch.eye(m, dtype=G.dtype, device=G.device).expand(B, m, m)
+    zero = torch.zeros(B, m, n, dtype=G.dtype, device=G.device)
+    Qe = torch.zeros(B, n + m, n + m, dtype=G.dtype, device=G.device)
+    Qe[:, :n, :n] = Q
+    qe = torch.cat([q, rho[:, None].expand(B, m)], -1)
+    Ge = torch.cat([torch.cat([G, -eye], -1), torch.cat([zero, -eye], -1)], 1)
+    he = torch.cat([h, torch.zeros_like(h)], -1)
+    Ae = None if A is None else torch.cat([A, torch.zeros(B, A.shape[1], m).to(A)], -1)
+    res = interior_point(Qe, qe, Ge, he, Ae, b, tol, max_iter)
+    return res, res.z[:, n:]
+
+
+def solve(qp: QP, options: NativeOptions = NativeOptions()) -> NativeSolution:
+    """Solve a batch; see the module docstring. Runs without autograd.
+
+    float32 problems are solved in float64 and the results cast back: the systems are
+    tiny, so the cost is small, and single precision is too coarse for the active-set
+    polish to certify points reliably (seen on degenerate instances).
+    """
+    with torch.no_grad():
+        if qp.dtype == torch.float64:
+            return _solve(qp.expanded(), options)
+        wide = QP(*(None if x is None else x.double() for x in (
+            qp.Q, qp.q, qp.G, qp.h, qp.A, qp.b)))
+        return _solve(wide.expanded(), options).to(qp.dtype)
+
+
+def _solve(qp: QP, opt: NativeOptions) -> NativeSolution:
+    Q, q, G, h, A, b = qp.Q, qp.q, qp.G, qp.h, qp.A, qp.b
+    B, m, n = G.shape
+    dtype, device = G.dtype, G.device
+    tol = opt.resolved_tol(dtype)
+    delta = opt.resolved_delta(dtype)
+    status = torch.full((B,), SOLVED, dtype=torch.long, device=device)
+    violated = torch.zeros(B, m, dtype=torch.bool, device=device)
+    rho = torch.zeros(B, dtype=dtype, device=device)
+    if m > 0:
+        res = interior_point(Q, q, G, h, A, b, tol, opt.max_iter)
+        z, s, lam, nu_ipm, iters = res.z, res.s, res.lam, res.nu, res.iterations
+        active = lam > s
+        bad = ~res.converged
+        if bool(bad.any()):
+            idx = bad.nonzero().squeeze(-1)
+            rho_sub = opt.elastic_penalty * (1.0 + q[idx].abs().amax(-1))
+            eres, slack = _elastic(qp, idx, tol, opt.max_iter, rho_sub)
+            ez = eres.z[:, :n]
+            resid = _mv(G[idx], ez) - h[idx]
+            feas_tol = 10 * tol * (1.0 + h[idx].abs().amax(-1, keepdim=True))
+            viol_sub = slack > feas_tol
+            tight_sub = (~viol_sub) & (eres.lam[:, :m] > eres.s[:, :m])
+            z = z.index_copy(0, idx, ez)
+            lam = lam.index_copy(0, idx, eres.lam[:, :m].clamp(max=rho_sub[:, None]))
+            s = s.index_copy(0, idx, (-resid).clamp_min(0))
+            if nu_ipm is not None:
+                nu_ipm = nu_ipm.index_copy(0, idx, eres.nu)
+            iters = iters.index_add(0, idx, eres.iterations)
+            active = active.index_copy(0, idx, tight_sub)
+            relaxed = viol_sub.any(-1)
+            violated = violated.index_copy(0, idx, viol_sub & relaxed[:, None])
+            rho = rho.index_copy(0, idx, torch.where(relaxed, rho_sub, torch.zeros_like(rho_sub)))
+            sub_status = torch.where(
+                eres.converged,
+                torch.where(relaxed, RELAXED, SOLVED),
+                torch.full_like(relaxed, FAILED, dtype=torch.long),
+            )
+            status = status.index_copy(0, idx, sub_status.long())
+    else:
+        z = torch.zeros(B, n, dtype=dtype, device=device)
+        lam = torch.zeros(B, 0, dtype=dtype, device=device)
+        nu_ipm = None if A is None else torch.zeros_like(b)
+        iters = torch.zeros(B, dtype=torch.long, device=device)
+        active = torch.zeros(B, 0, dtype=torch.bool, device=device)
+
+    z, lam, mu, nu, polished, active, factor = _polish(
+        Q, q, G, h, A, b, z, lam, nu_ipm, active, violated, rho, status, tol, delta, opt
+    )
+    if m == 0:
+        # Equality-only (or unconstrained) QP: the KKT solve is the solution.
+        status = torch.where(torch.isfinite(z).all(-1), status, FAILED)
+    z = torch.nan_to_num(z)
+    # Report residuals of what is returned.
+    r_d = _mv(Q, z) + q + _mtv(G, lam)
+    if A is not None:
+        r_d = r_d + _mtv(A, nu)
+    viol = (_mv(G, z) - h) if m else torch.zeros(B, 0, dtype=dtype, device=device)
+    viol = torch.where(violated, torch.zeros_like(viol), viol)
+    primal = viol.clamp_min(0).amax(-1) if m else torch.zeros(B, dtype=dtype, device=device)
+    if A is not None:
+        primal = torch.maximum(primal, (_mv(A, z) - b).abs().amax(-1))
+    # Certify what is returned: a "solved" point must be feasible.
+    feas_scale = 1.0 + (h.abs().amax(-1) if m else torch.zeros_like(primal))
+    status = torch.where((status == SOLVED) & (primal > 1e2 * tol * feas_scale), FAILED, status)
+    info = QPInfo(
+        status=status,
+        iterations=iters,
+        primal_residual=primal,
+        dual_residual=r_d.abs().amax(-1),
+        active=active,
+        duals=lam,
+        eq_duals=nu,
+        polished=polished,
+    )
+    return NativeSolution(z, info, factor, mu, nu, violated, rho)
+
+
+def _polish(
+    Q: Tensor, q: Tensor, G: Tensor, h: Tensor, A: Tensor | None, b: Tensor | None,
+    z: Tensor, lam: Tensor, nu: Tensor | None, active: Tensor, violated: Tensor,
+    rho: Tensor, status: Tensor, tol: float, delta: float, opt: NativeOptions,
+) -> tuple[Tensor, Tensor, Tensor, Tensor | None, Tensor, Tensor, KKTFactor]:
+    """Solve the binding-set KKT system and keep its point where it is certified.
+
+    Round 1 uses the interior point's binding guess; where its point is infeasible or has
+    negative multipliers, round 2 drops the negative-multiplier rows and adds the
+    violated ones. A point is accepted when it is feasible (all rows but the elastic ones)
+    with non-negative multipliers. For degenerate binding sets (more binding rows than
+    the point needs) the multipliers are not unique and the minimum-norm ones can be
+    negative: round 1's point is then kept if it is no worse than the interior-point
+    iterate, with the interior point's λ. Otherwise the interior-point iterate is kept.
+    Returns z, λ (B, m), compact binding multipliers μ, ν, the accepted mask, the final
+    binding set and its factorisation, reused by the backward pass.
+    """
+    B, m, n = G.shape
+    fixed = violated.to(G.dtype) * rho[:, None]
+    q_eff = q + _mtv(G, fixed)
+    usable = status != FAILED
+    if m == 0:
+        factor = binding_kkt(Q, G, A, active, delta)
+        zp, nup, mup = _binding_solve(factor, q_eff, h, b, opt.refine_steps)
+        return zp, lam, mup, nup, usable & torch.isfinite(zp).all(-1), active, factor
+    scale = 1.0 + torch.maximum(h.abs().amax(-1), q.abs().amax(-1))
+
+    def attempt(binding: Tensor):
+        factor = binding_kkt(Q, G, A, binding, delta)
+        zp, nup, mup = _binding_solve(factor, q_eff, h, b, opt.refine_steps)
+        slack = _mv(G, zp) - h
+        worst = torch.where(violated, torch.zeros_like(slack), slack).amax(-1)
+        if A is not None:
+            worst = torch.maximum(worst, (_mv(A, zp) - b).abs().amax(-1))
+        feas = (worst <= 10 * tol * scale) & torch.isfinite(zp).all(-1) & usable
+        lam_full = torch.zeros_like(lam).scatter_add(1, factor.idx, mup * factor.mask)
+        dual = lam_full.amin(-1) >= -10 * tol * scale
+        return zp, nup, lam_full, slack, feas, dual, factor
+
+    zp1, nu1, lam1, slack1, feas1, dual1, factor1 = attempt(active)
+    acc1 = feas1 & dual1
+    active2 = (active & (lam1 >= 0)) | (~active & ~violated & (slack1 > 10 * tol * scale[:, None]))
+    active2 = torch.where(acc1[:, None], active, active2)
+    zp2, nu2, lam2, _, feas2, dual2, _ = attempt(active2)
+    acc2 = ~acc1 & feas2 & dual2
+
+    def f(x: Tensor) -> Tensor:
+        return 0.5 * (x * _mv(Q, x)).sum(-1) + (q_eff * x).sum(-1)
+
+    # The interior-point iterate may be slightly infeasible; its Lagrangian term bounds
+    # how much lower than the optimum its objective can be.
+    lag = (lam * (_mv(G, z) - h)).sum(-1).abs()
+    no_worse = f(zp1) <= f(z) + lag + 1e-3 * tol * (1.0 + f(z).abs())
+    acc3 = ~acc1 & ~acc2 & feas1 & no_worse
+    if not opt.polish:
+        acc1 = acc2 = acc3 = torch.zeros_like(acc1)
+    lam_ipm_bind = torch.where(active, lam, torch.zeros_like(lam))
+    c1, c2, c3 = acc1[:, None], acc2[:, None], acc3[:, None]
+    z = torch.where(c1 | c3, zp1, torch.where(c2, zp2, z))
+    lam = torch.where(c1, lam1.clamp_min(0), torch.where(
+        c2, lam2.clamp_min(0), torch.where(c3, lam_ipm_bind, lam))) + torch.where(
+        c1 | c2 | c3, fixed, torch.zeros_like(fixed))
+    if A is not None:
+        nu = torch.where(c1, nu1, torch.where(c2, nu2, nu))
+    final = torch.where(c2, active2, active)
+    factor = binding_kkt(Q, G, A, final, delta) if bool(acc2.any()) else factor1
+    mu = torch.gather(torch.where(violated, torch.zeros_like(lam), lam), 1, factor.idx)
+    return z, lam, mu * factor.mask, nu, acc1 | acc2 | acc3, final, factor
+
+
+def factor_rows(G: Tensor, factor: KKTFactor) -> Tensor:
+    """The binding rows C (B, k, n) of G in the factor's compact order (padding zeroed)."""
+    B, _, n = G.shape
+    k = factor.idx.shape[1]
+    C = torch.gather(G, 1, factor.idx.unsqueeze(-1).expand(B, k, n))
+    return C * factor.mask.unsqueeze(-1)
+
+
+def implicit_backward(
+    sol: NativeSolution, grad_z: Tensor, refine_steps: int
+) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor | None, Tensor | None]:
+    """Gradients w.r.t. (Q, q, G, h, A, b), all expanded to the batch (see module doc)."""
+    f = sol.factor
+    out_dtype = grad_z.dtype
+    grad_z = grad_z.to(f.K0.dtype)
+    n, p = f.n, f.p
+    B = grad_z.shape[0]
+    k = f.idx.shape[1]
+    m = sol.violated.shape[1]
+    rhs = torch.cat([grad_z, grad_z.new_zeros(B, p + k)], -1)
+    y = f.solve(rhs, refine_steps)
+    ok = (sol.info.status != FAILED)[:, None]
+    y = torch.where(ok, torch.nan_to_num(y), torch.zeros_like(y))
+    u, w_eq, w = y[:, :n], y[:, n : n + p], y[:, n + p :] * f.mask
+    wide = f.K0.dtype
+    z = sol.z.to(wide)
+    dq = -u
+    dQ = -0.5 * (u.unsqueeze(-1) * z.unsqueeze(-2) + z.unsqueeze(-1) * u.unsqueeze(-2))
+    mu = sol.mu.to(wide) * f.mask
+    dC = -(mu.unsqueeze(-1) * u.unsqueeze(-2) + w.unsqueeze(-1) * z.unsqueeze(-2))
+    dG = grad_z.new_zeros(B, m, n)
+    dG = dG.scatter_add(1, f.idx.unsqueeze(-1).expand(B, k, n), dC * f.mask.unsqueeze(-1))
+    dG = dG - (sol.violated.to(u.dtype) * sol.rho[:, None]).unsqueeze(-1) * u.unsqueeze(-2)
+    dh = grad_z.new_zeros(B, m).scatter_add(1, f.idx, w)
+    dA = db = None
+    if p:
+        nu = sol.nu.to(wide)
+        dA = -(nu.unsqueeze(-1) * u.unsqueeze(-2) + w_eq.unsqueeze(-1) * z.unsqueeze(-2))
+        db = w_eq
+    grads = (dQ, dq, dG, dh, dA, db)
+    return tuple(None if g is None else g.to(out_dtype) for g in grads)

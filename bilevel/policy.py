@@ -1,0 +1,198 @@
+"""``BilevelPolicy``: a Gaussian actor-critic whose actions pass through a lower-level QP.
+
+The upper network gives μ(s). A *lower level* — any callable ``lower(y, context) -> QP``
+— builds the QP whose solution z*(y) is the executed action; a :class:`~bilevel.QPLayer`
+solves it. Where the Gaussian sits, and how ∂/∂φ crosses the lower level, is the
+gradient mode (DESIGN §3):
+
+=====================  ======================  ===========  ==============================
+mode                   distribution            executed     ∂ log π / ∂φ through z*
+=====================  ======================  ===========  ==============================
+``none``               N(μ, σ)                 a            (no lower level; plain RL)
+``detached``           N(μ, σ) over *desired*  z*(a)        not at all (QP = environment)
+``straight_through``   N(z*(μ), σ)             z*(a)        identity Jacobian
+``implicit``           N(z*(μ), σ)             z*(a)        exact Jacobian (implicit KKT)
+=====================  ======================  ===========  ==============================
+
+``a`` is the sample PPO stores and scores; the executed action is a function of it.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass
+from typing import Any, Literal
+
+import torch
+from torch import Tensor, nn
+from torch.distributions import Normal
+
+from .info import QPInfo
+from .layer import QPLayer
+from .qp import QP
+
+Mode = Literal["none", "detached", "straight_through", "implicit"]
+MODES = ("none", "detached", "straight_through", "implicit")
+Context = Tensor | Mapping[str, Tensor] | None
+LowerLevel = Callable[[Tensor, Any], QP]
+
+
+def mlp(sizes: Sequence[int], activation: type[nn.Module] = nn.Tanh, out_gain: float = 1.0):
+    """Orthogonally initialised MLP (the PPO convention of CleanRL / SB3)."""
+    layers: list[nn.Module] = []
+    for i in range(len(sizes) - 1):
+        lin = nn.Linear(sizes[i], sizes[i + 1])
+        last = i == len(sizes) - 2
+        nn.init.orthogonal_(lin.weight, out_gain if last else math.sqrt(2))
+        nn.init.zeros_(lin.bias)
+        layers.append(lin)
+        if not last:
+            layers.append(activation())
+    return nn.Sequential(*layers)
+
+
+@dataclass
+class PolicyStep:
+    """One decision of the policy for a batch (all detached)."""
+
+    sample: Tensor  # (B, n) what PPO stores; ``log_prob`` is its log-density
+    action: Tensor  # (B, n) what the environment executes
+    log_prob: Tensor  # (B,)
+    value: Tensor  # (B,)
+    mean: Tensor  # (B, n) mean of the distribution
+    info: QPInfo | None  # lower-level report of the executed action
+
+
+@dataclass
+class Evaluation:
+    """Differentiable quantities PPO's loss needs for stored samples."""
+
+    log_prob: Tensor  # (B,)
+    entropy: Tensor  # (B,)
+    value: Tensor  # (B,)
+    projection_residual: Tensor  # (B,) ‖z*(μ) − μ‖² (0 without a lower level)
+
+
+class BilevelPolicy(nn.Module):
+    """Upper network + lower-level QP + value head.
+
+    Args:
+        obs_dim: observation size.
+        act_dim: size of the command (the QP's variable).
+        lower: builder ``lower(y, context) -> QP`` of the lower level; required unless
+            ``mode == "none"``.
+        mode: gradient mode, see the module docstring.
+        layer: the :class:`QPLayer` solving the lower level (default native, implicit).
+        hidden: hidden sizes of the actor and the critic.
+        init_log_std: initial log standard deviation (state independent, learned).
+        action_scale: per-dimension scale of the actor's output (μ = scale · net(s)), so
+            the network works in normalised units.
+    """
+
+    def __init__(
+        self,
+        obs_dim: int,
+        act_dim: int,
+        lower: LowerLevel | None = None,
+        mode: Mode = "implicit",
+        layer: QPLayer | None = None,
+        hidden: Sequence[int] = (64, 64),
+        init_log_std: float = -0.5,
+        action_scale: Tensor | Sequence[float] | float = 1.0,
+        activation: type[nn.Module] = nn.Tanh,
+    ) -> None:
+        super().__init__()
+        if mode not in MODES:
+            raise ValueError(f"unknown gradient mode {mode!r}; choose one of {MODES}")
+        if mode != "none" and lower is None:
+            raise ValueError(f"mode {mode!r} needs a lower level (lower=...)")
+        layer = layer if layer is not None else QPLayer("native", "implicit")
+        if mode == "implicit" and layer.gradient != "implicit":
+            raise ValueError("mode 'implicit' needs a QPLayer with gradient='implicit'")
+        self.mode = mode
+        self.lower = lower
+        self.layer = layer
+        self.obs_dim, self.act_dim = obs_dim, act_dim
+        self.actor = mlp([obs_dim, *hidden, act_dim], activation, out_gain=0.01)
+        self.critic = mlp([obs_dim, *hidden, 1], activation, out_gain=1.0)
+        self.log_std = nn.Parameter(torch.full((act_dim,), float(init_log_std)))
+        scale = torch.as_tensor(action_scale, dtype=torch.float32).expand(act_dim).clone()
+        self.register_buffer("action_scale", scale)
+
+    # ----------------------------------------------------------------- pieces
+    def upper(self, obs: Tensor) -> Tensor:
+        """μ(s): the upper level's desired command."""
+        return self.actor(obs) * self.action_scale
+
+    def value(self, obs: Tensor) -> Tensor:
+        return self.critic(obs).squeeze(-1)
+
+    def project(self, y: Tensor, context: Context) -> tuple[Tensor, QPInfo]:
+        """z*(y) through the lower level (with the layer's gradient)."""
+        z, info = self.layer(self.lower(y, context))
+        return z, info
+
+    def mean(self, obs: Tensor, context: Context) -> tuple[Tensor, Tensor, QPInfo | None]:
+        """Mean of the Gaussian per the mode, the raw μ, and the mean projection's info."""
+        mu = self.upper(obs)
+        if self.mode in ("none", "detached"):
+            return mu, mu, None
+        if self.mode == "straight_through":
+            with torch.no_grad():
+                z, info = self.project(mu.detach(), context)
+            return mu + (z - mu).detach(), mu, info
+        z, info = self.project(mu, context)
+        return z, mu, info
+
+    def distribution(self, mean: Tensor) -> Normal:
+        return Normal(mean, self.log_std.exp().expand_as(mean))
+
+    # ----------------------------------------------------------------- API
+    @torch.no_grad()
+    def act(self, obs: Tensor, context: Context = None, deterministic: bool = False) -> PolicyStep:
+        """Sample (or take the mean), and return what to execute with its log-prob."""
+        mean, _, mean_info = self.mean(obs, context)
+        dist = self.distribution(mean)
+        sample = mean if deterministic else dist.sample()
+        info = None
+        if self.mode == "none":
+            action = sample
+        elif deterministic and self.mode != "detached":
+            action, info = mean, mean_info
+        else:
+            action, info = self.project(sample, context)
+        return PolicyStep(
+            sample=sample,
+            action=action,
+            log_prob=dist.log_prob(sample).sum(-1),
+            value=self.value(obs),
+            mean=mean,
+            info=info,
+        )
+
+    def evaluate(
+        self, obs: Tensor, context: Context, sample: Tensor, projection_residual: bool = False
+    ) -> Evaluation:
+        """Log-prob, entropy and value of stored samples, differentiable w.r.t. φ.
+
+        With ``projection_residual`` the penalty ‖z*(μ) − μ‖² is returned too: through
+        the exact Jacobian in ``implicit`` mode, with z*(μ) held fixed otherwise (so it
+        pulls μ towards the feasible set).
+        """
+        mean, mu, _ = self.mean(obs, context)
+        dist = self.distribution(mean)
+        residual = torch.zeros_like(mu[..., 0])
+        if projection_residual and self.mode != "none":
+            if self.mode == "implicit":
+                z = mean
+            else:
+                with torch.no_grad():
+                    z, _ = self.project(mu.detach(), context)
+            residual = ((z - mu) ** 2).sum(-1)
+        return Evaluation(
+            log_prob=dist.log_prob(sample).sum(-1),
+            entropy=dist.entropy().sum(-1),
+            value=self.value(obs),
+            projection_residual=residual,
+        )

@@ -1,0 +1,86 @@
+"""The cvxpylayers backend: the independent reference for the native solver.
+
+The QP is written once per shape (n, m, p) in DPP form — ``½‖Lᵀz‖² + qᵀz`` with
+``Q = LLᵀ`` computed (differentiably) in torch — and wrapped in
+``cvxpylayers.torch.CvxpyLayer``, cached per shape and solver. It is slow (a conic solve
+per instance) but shares no code with :mod:`bilevel.native`.
+
+cvxpylayers raises for a whole batch when one instance fails; here the batch is then
+retried instance by instance and failing instances are flagged ``FAILED`` (z = 0, no
+gradient). Duals are not reported by this backend (``info.duals`` is zero); ``active``
+marks rows tight to 1e-6.
+"""
+
+from __future__ import annotations
+
+from functools import lru_cache
+from typing import Any
+
+import torch
+from torch import Tensor
+
+from .info import FAILED, SOLVED, QPInfo
+from .qp import QP
+
+
+@lru_cache(maxsize=32)
+def _layer(n: int, m: int, p: int, solver: str | None, args_key: tuple) -> Any:
+    import cvxpy as cp
+    from cvxpylayers.torch import CvxpyLayer
+
+    z = cp.Variable(n)
+    Lt = cp.Parameter((n, n))
+    q = cp.Parameter(n)
+    G = cp.Parameter((m, n))
+    h = cp.Parameter(m)
+    params = [Lt, q, G, h]
+    constraints = [G @ z <= h] if m else []
+    if p:
+        A = cp.Parameter((p, n))
+        b = cp.Parameter(p)
+        params += [A, b]
+        constraints.append(A @ z == b)
+    problem = cp.Problem(cp.Minimize(0.5 * cp.sum_squares(Lt @ z) + q @ z), constraints)
+    assert problem.is_dpp()
+    return CvxpyLayer(problem, parameters=params, variables=[z], solver=solver,
+                      solver_args=dict(args_key))
+
+
+class CvxpyLayersQP:
+    """Callable ``qp -> (z, info)`` through cvxpylayers (see the module docstring)."""
+
+    def __init__(self, solver: str | None = None, solver_args: dict[str, Any] | None = None):
+        self.solver = solver
+        self.solver_args = dict(solver_args or {})
+
+    def __call__(self, qp: QP) -> tuple[Tensor, QPInfo]:
+        qp = qp.expanded()
+        B = qp.batch_size
+        layer = _layer(qp.n, qp.m, qp.p, self.solver, tuple(sorted(self.solver_args.items())))
+        Lt = torch.linalg.cholesky(qp.Q).transpose(-1, -2)
+        params = [Lt, qp.q, qp.G, qp.h] + ([qp.A, qp.b] if qp.A is not None else [])
+        status = torch.full((B,), SOLVED, dtype=torch.long, device=qp.device)
+        try:
+            (z,) = layer(*params)
+        except Exception:  # noqa: BLE001 - any solver failure: retry one by one
+            rows = []
+            for i in range(B):
+                try:
+                    (zi,) = layer(*(x[i] for x in params))
+                except Exception:  # noqa: BLE001
+                    zi = qp.q.new_zeros(qp.n)
+                    status[i] = FAILED
+                rows.append(zi)
+            z = torch.stack(rows)
+        z = z.to(qp.dtype)
+        with torch.no_grad():
+            slack = (qp.G @ z.unsqueeze(-1)).squeeze(-1) - qp.h
+            info = QPInfo(
+                status=status,
+                iterations=torch.zeros(B, dtype=torch.long, device=qp.device),
+                primal_residual=qp.violation(z),
+                dual_residual=torch.full((B,), float("nan"), dtype=qp.dtype, device=qp.device),
+                active=slack.abs() <= 1e-6,
+                duals=torch.zeros_like(slack),
+            )
+        return z, info

@@ -1,0 +1,53 @@
+"""DQCT scenarios: seeded corridor-map generators, fixed test sets, geodesic fields.
+
+Three scenarios (DESIGN.md §4): ``"left"`` and ``"right"`` turns and the ``"forward"``
+bottleneck. Each instance is a :class:`Layout` (walls, start, goal, widths, generator
+parameters, a solvability tag and a geodesic distance grid); :func:`stack` turns a list
+of layouts into a :class:`LayoutBatch` of tensors for the batched simulator.
+
+>>> import numpy as np
+>>> from blct import scenarios
+>>> lay = scenarios.generate("left", np.random.default_rng(0))
+>>> batch = scenarios.stack(scenarios.test_set("left")[:4])
+"""
+
+from .geodesic import INFLATION, RESOLUTION, UNREACHABLE, compute_field, geodesic_distance
+from .layout import TEAM, Layout, LayoutBatch, TeamGeometry, stack, team_boxes
+from .registry import (
+    SCENARIOS,
+    TEST_SET_SIZE,
+    from_params,
+    generate,
+    grid_shape,
+    make_generator,
+    sample_params,
+    test_set,
+    test_set_params,
+    training_params,
+    training_pool,
+)
+
+__all__ = [
+    "SCENARIOS",
+    "TEST_SET_SIZE",
+    "TEAM",
+    "TeamGeometry",
+    "Layout",
+    "LayoutBatch",
+    "stack",
+    "team_boxes",
+    "make_generator",
+    "generate",
+    "sample_params",
+    "from_params",
+    "grid_shape",
+    "training_params",
+    "training_pool",
+    "test_set",
+    "test_set_params",
+    "compute_field",
+    "geodesic_distance",
+    "RESOLUTION",
+    "INFLATION",
+    "UNREACHABLE",
+]

@@ -1,0 +1,154 @@
+"""Scenario registry, seeded training pools and the fixed test sets.
+
+Seed streams (``k`` is the scenario's index in :data:`SCENARIOS`): instance ``i`` of the
+*test* set of a scenario is drawn from ``np.random.SeedSequence([k, 1, i])``; instance
+``i`` of a *training* pool with seed ``s`` from ``np.random.SeedSequence([k, 0, s, i])``.
+The two spawn keys differ in their second word, so no training pool ever replays a test
+instance's stream. The test sets' parameters are also stored in
+``blct/data/scenario_test_sets.json`` (written by :func:`write_test_set_json`), and a test
+checks that the code regenerates them exactly.
+"""
+
+from __future__ import annotations
+
+import json
+from functools import lru_cache
+from importlib import resources
+from pathlib import Path
+from types import ModuleType
+from typing import Any, Protocol
+
+import numpy as np
+
+from . import forward, left, right
+from .layout import Layout
+
+__all__ = [
+    "SCENARIOS",
+    "TEST_SET_SIZE",
+    "make_generator",
+    "generate",
+    "sample_params",
+    "from_params",
+    "grid_shape",
+    "training_params",
+    "training_pool",
+    "test_set_params",
+    "test_set",
+    "write_test_set_json",
+    "load_test_set_json",
+    "TEST_SET_JSON",
+]
+
+SCENARIOS = ("left", "right", "forward")
+TEST_SET_SIZE = 100
+TEST_SET_JSON = "scenario_test_sets.json"
+
+_MODULES: dict[str, ModuleType] = {"left": left, "right": right, "forward": forward}
+
+
+class LayoutGenerator(Protocol):
+    """``generate(rng) -> Layout``."""
+
+    def __call__(self, rng: np.random.Generator) -> Layout: ...
+
+
+def _module(name: str) -> ModuleType:
+    if name not in _MODULES:
+        raise ValueError(f"unknown scenario {name!r}; valid scenarios: {', '.join(SCENARIOS)}")
+    return _MODULES[name]
+
+
+def make_generator(name: str) -> LayoutGenerator:
+    """The generator ``generate(rng) -> Layout`` of scenario ``name``."""
+    return _module(name).generate
+
+
+def generate(name: str, rng: np.random.Generator) -> Layout:
+    """One random layout of scenario ``name``."""
+    return _module(name).generate(rng)
+
+
+def sample_params(name: str, rng: np.random.Generator) -> dict[str, Any]:
+    """The parameters of one random instance, without building its field (cheap)."""
+    return _module(name).sample_params(rng)
+
+
+def from_params(params: dict[str, Any], with_field: bool = True) -> Layout:
+    """Rebuild a layout from its parameters (``params["scenario"]`` picks the scenario)."""
+    return _module(params["scenario"]).build(params, with_field)
+
+
+def grid_shape(name: str) -> tuple[int, int]:
+    """``(H, W)`` of the geodesic grid shared by all instances of scenario ``name``."""
+    return tuple(_module(name).GRID_SHAPE)
+
+
+def _rng(name: str, *words: int) -> np.random.Generator:
+    return np.random.default_rng(np.random.SeedSequence([SCENARIOS.index(name), *words]))
+
+
+def training_params(name: str, size: int, seed: int = 0) -> list[dict[str, Any]]:
+    """Parameters of training instances ``0..size-1`` of pool ``seed`` (no fields built)."""
+    _module(name)
+    if seed < 0:
+        raise ValueError("seed must be non-negative")
+    return [sample_params(name, _rng(name, 0, seed, i)) for i in range(size)]
+
+
+def training_pool(name: str, size: int, seed: int = 0) -> list[Layout]:
+    """``size`` training layouts of scenario ``name`` from training stream ``seed``."""
+    return [from_params(p) for p in training_params(name, size, seed)]
+
+
+def test_set_params(name: str) -> list[dict[str, Any]]:
+    """Parameters of the fixed test set of scenario ``name`` (fresh copies)."""
+    _module(name)
+    return [sample_params(name, _rng(name, 1, i)) for i in range(TEST_SET_SIZE)]
+
+
+@lru_cache(maxsize=len(SCENARIOS))
+def _test_set(name: str) -> tuple[Layout, ...]:
+    return tuple(from_params(p) for p in test_set_params(name))
+
+
+def test_set(name: str) -> list[Layout]:
+    """The fixed 100-instance test set of scenario ``name`` (built once, then cached).
+
+    The layouts are shared by all callers: treat them as read-only.
+    """
+    _module(name)
+    return list(_test_set(name))
+
+
+def load_test_set_json() -> dict[str, list[dict[str, Any]]]:
+    """The stored test-set parameters ``{scenario: [params, ...]}``."""
+    text = resources.files("blct").joinpath("data").joinpath(TEST_SET_JSON).read_text()
+    return json.loads(text)["scenarios"]
+
+
+def write_test_set_json(path: str | Path | None = None) -> Path:
+    """Write the test sets' parameters (not the fields) as JSON; returns the path."""
+    if path is None:
+        path = Path(__file__).resolve().parent.parent / "data" / TEST_SET_JSON
+    path = Path(path)
+    head = {
+        "description": "Parameters of the fixed DQCT test sets; regenerate with "
+        "blct.scenarios.registry.write_test_set_json(); rebuild a layout with "
+        "blct.scenarios.from_params(params).",
+        "seed_stream": "np.random.SeedSequence([scenario_index, 1, i])",
+    }
+    lines = ["{"] + [f" {json.dumps(k)}: {json.dumps(v)}," for k, v in head.items()]
+    lines.append(' "scenarios": {')
+    for k, name in enumerate(SCENARIOS):
+        lines.append(f"  {json.dumps(name)}: [")
+        rows = [f"   {json.dumps(p, separators=(',', ':'))}" for p in test_set_params(name)]
+        lines.append(",\n".join(rows))
+        lines.append("  ]" + ("," if k < len(SCENARIOS) - 1 else ""))
+    lines += [" }", "}"]
+    path.write_text("\n".join(lines) + "\n")
+    return path
+
+
+test_set.__test__ = False  # not a pytest test when imported into a test module
+test_set_params.__test__ = False

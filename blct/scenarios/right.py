@@ -1,0 +1,36 @@
+"""Right turn: the left turn mirrored (``y -> -y``); the second corridor runs along -y.
+
+Same parameter distribution as :mod:`blct.scenarios.left` (see there); the instances come
+from the right turn's own seed streams, so they are not mirror images of left instances.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from . import left
+from .layout import Layout
+
+__all__ = ["NAME", "GRID_SHAPE", "sample_params", "build", "generate"]
+
+NAME = "right"
+GRID_SHAPE = left.GRID_SHAPE
+
+
+def sample_params(rng: np.random.Generator) -> dict[str, Any]:
+    """Draw the parameters of one right-turn instance."""
+    return left.sample_params(rng, NAME)
+
+
+def build(params: dict[str, Any], with_field: bool = True) -> Layout:
+    """Build a right-turn layout from its parameters."""
+    if params["scenario"] != NAME:
+        raise ValueError(f"not right-turn parameters: scenario={params['scenario']!r}")
+    return left.build(params, with_field)
+
+
+def generate(rng: np.random.Generator) -> Layout:
+    """A random right-turn layout."""
+    return build(sample_params(rng))

@@ -1,0 +1,145 @@
+"""The native QP backend against an independent reference (cvxpy + Clarabel)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from bilevel import QP, RELAXED, SOLVED, QPLayer
+from bilevel.native import NativeOptions
+from tests.qp_cases import clarabel_solve, random_qp
+
+# (batch, n, m, p): the DQCT size first, then larger ones; 1200 instances in all.
+SIZES = [(600, 5, 24, 0), (200, 5, 30, 0), (200, 12, 40, 2), (200, 20, 60, 4)]
+
+
+@pytest.mark.parametrize("batch,n,m,p", SIZES)
+def test_matches_clarabel_instance_by_instance(batch, n, m, p):
+    qp = random_qp(batch, n, m, p, seed=n * 100 + m, active_fraction=0.1)
+    z, info = QPLayer("native")(qp)
+    assert bool((info.status == SOLVED).all())
+    worst = 0.0
+    for i in range(batch):
+        zr, _, status = clarabel_solve(qp, i)
+        assert status == "optimal"
+        worst = max(worst, float(np.abs(zr - z[i].numpy()).max()))
+    assert worst <= 1e-8, worst
+    assert float(info.primal_residual.max()) <= 1e-10
+    # Stationarity is exact where the binding set is non-degenerate; at over-determined
+    # vertices the multipliers (not unique there) come from the interior point.
+    assert float(info.dual_residual.median()) <= 1e-12
+    assert float(info.dual_residual.max()) <= 1e-4
+    # Complementarity and dual feasibility of the reported multipliers.
+    slack = (qp.h - (qp.G @ z.unsqueeze(-1)).squeeze(-1))
+    assert float(info.duals.min()) >= 0.0
+    assert float((info.duals * slack).abs().max()) <= 1e-8
+
+
+def test_heavily_degenerate_vertices():
+    """A third of the rows pass through one vertex: multipliers are far from unique."""
+    qp = random_qp(300, 5, 24, seed=11, active_fraction=0.3)
+    z, info = QPLayer("native")(qp)
+    assert bool((info.status == SOLVED).all())
+    worst = max(float(np.abs(clarabel_solve(qp, i)[0] - z[i].numpy()).max()) for i in range(300))
+    assert worst <= 1e-6, worst
+    assert float(info.primal_residual.max()) <= 1e-9
+
+
+def _box_projection(y: torch.Tensor, lo: float, hi: float) -> QP:
+    n = y.shape[-1]
+    eye = torch.eye(n, dtype=y.dtype)
+    G = torch.cat([eye, -eye])
+    h = torch.cat([torch.full((n,), hi), torch.full((n,), -lo)]).to(y.dtype)
+    return QP.least_squares(eye, y, G, h)
+
+
+def test_weakly_active_and_degenerate_rows():
+    """Targets exactly on a face (tight with λ = 0), duplicated rows, over-determined vertex."""
+    y = torch.tensor([[1.0, 0.2, -3.0], [1.0, 1.0, 1.0], [0.5, -1.0, 2.0]], dtype=torch.float64)
+    z, info = QPLayer()(_box_projection(y, -1.0, 1.0))
+    assert torch.allclose(z, y.clamp(-1, 1), atol=1e-12, rtol=0)
+    assert bool((info.status == SOLVED).all())
+    # Duplicated and redundant rows: three constraints through the optimum in 2D.
+    G = torch.tensor([[1.0, 0.0], [1.0, 0.0], [0.0, 1.0], [1.0, 1.0]], dtype=torch.float64)
+    h = torch.tensor([0.0, 0.0, 0.0, 0.0], dtype=torch.float64)
+    target = torch.tensor([[2.0, 3.0], [-1.0, 2.0], [1.0, -5.0]], dtype=torch.float64)
+    qp = QP.least_squares(torch.eye(2, dtype=torch.float64), target, G, h)
+    z, info = QPLayer()(qp)
+    for i in range(3):
+        zr, _, _ = clarabel_solve(qp, i)
+        assert np.abs(zr - z[i].numpy()).max() <= 1e-8
+    assert bool((info.status == SOLVED).all())
+
+
+def test_float32_is_accurate_to_single_precision():
+    qp64 = random_qp(256, 5, 24, seed=3, active_fraction=0.1)
+    qp32 = QP(*(x.float() for x in (qp64.Q, qp64.q, qp64.G, qp64.h)))
+    z64, _ = QPLayer()(qp64)
+    z32, info = QPLayer()(qp32)
+    assert z32.dtype == torch.float32
+    ok = info.status == SOLVED
+    assert float(ok.double().mean()) >= 0.98
+    assert float((z32.double() - z64)[ok].abs().max()) <= 1e-4
+
+
+def test_infeasible_instances_are_relaxed_and_do_not_poison_the_batch():
+    qp = random_qp(64, 5, 24, seed=7).expanded()
+    G, h = qp.G.clone(), qp.h.clone()
+    bad = torch.tensor([3, 10, 50])
+    # Rows 0 and 1 become  g·z ≤ -1  and  -g·z ≤ -1: contradictory.
+    G[bad, 1] = -G[bad, 0]
+    h[bad, 0] = -1.0
+    h[bad, 1] = -1.0
+    broken = QP(qp.Q, qp.q, G, h)
+    z, info = QPLayer()(broken)
+    z_ok, _ = QPLayer()(qp)
+    good = torch.ones(64, dtype=torch.bool)
+    good[bad] = False
+    assert bool((info.status[bad] == RELAXED).all())
+    assert bool((info.status[good] == SOLVED).all())
+    assert torch.isfinite(z).all()
+    # Untouched instances are exactly what they are alone.
+    keep = good.nonzero().squeeze(-1)
+    untouched = keep[~torch.isin(keep, bad)]
+    zi, _ = QPLayer()(QP(qp.Q[untouched], qp.q[untouched], G[untouched], h[untouched]))
+    assert torch.allclose(zi, z[untouched], atol=1e-10, rtol=0)
+    del z_ok
+    # The relaxed point solves the elastic problem  min f(z) + rho * sum(max(0, Gz - h)).
+    import cvxpy as cp
+
+    rho_scale = NativeOptions().elastic_penalty
+    for i in bad.tolist():
+        Q, q, Gi, hi = (x[i].numpy() for x in (qp.Q, qp.q, G, h))
+        rho = rho_scale * (1 + np.abs(q).max())
+        v = cp.Variable(5)
+        obj = 0.5 * cp.quad_form(v, cp.psd_wrap(Q)) + q @ v + rho * cp.sum(cp.pos(Gi @ v - hi))
+        cp.Problem(cp.Minimize(obj)).solve(solver="CLARABEL", tol_gap_abs=1e-12,
+                                           tol_gap_rel=1e-12, tol_feas=1e-12)
+        assert np.abs(v.value - z[i].numpy()).max() <= 1e-6
+
+
+def test_gradients_are_finite_for_relaxed_instances():
+    qp = random_qp(8, 5, 24, seed=9).expanded()
+    G, h = qp.G.clone(), qp.h.clone()
+    G[0, 1] = -G[0, 0]
+    h[0, :2] = -1.0
+    q = qp.q.clone().requires_grad_(True)
+    z, info = QPLayer()(QP(qp.Q, q, G, h))
+    z.sum().backward()
+    assert info.status[0] == RELAXED
+    assert torch.isfinite(q.grad).all()
+
+
+def test_equality_only_and_unconstrained():
+    Q = torch.eye(3, dtype=torch.float64) * 2
+    q = torch.tensor([[2.0, -4.0, 0.0]], dtype=torch.float64)
+    G = torch.zeros(1, 0, 3, dtype=torch.float64)
+    h = torch.zeros(1, 0, dtype=torch.float64)
+    z, info = QPLayer()(QP(Q, q, G, h))
+    assert torch.allclose(z, torch.tensor([[-1.0, 2.0, 0.0]], dtype=torch.float64))
+    A = torch.tensor([[[1.0, 1.0, 1.0]]], dtype=torch.float64)
+    b = torch.tensor([[3.0]], dtype=torch.float64)
+    z, info = QPLayer()(QP(Q, q, G, h, A, b))
+    assert abs(float(z.sum()) - 3.0) <= 1e-12
+    assert bool((info.status == SOLVED).all())
