@@ -49,7 +49,7 @@ def make_parser() -> argparse.ArgumentParser:
     p.add_argument("--eval-every", type=int, default=50_000, help="steps between evaluations")
     p.add_argument("--eval-episodes", type=int, default=10, help="deterministic episodes")
     p.add_argument("--num-envs", type=int, default=8)
-    p.add_argument("--num-steps", type=int, default=256, help="rollout length per env")
+    p.add_argument("--num-steps", type=int, default=250, help="rollout length per env")
     p.add_argument("--minibatches", type=int, default=32)
     p.add_argument("--epochs", type=int, default=10)
     p.add_argument("--lr", type=float, default=1e-3)

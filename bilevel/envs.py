@@ -228,8 +228,14 @@ class GymVectorAdapter:
             "episode_metrics": metrics,
             "gym_info": gym_info,
         }
-        t = lambda x: torch.as_tensor(x, device=self.device)  # noqa: E731
-        return self._obs(obs), t(reward).to(self.dtype), t(terminated), t(truncated), None, info
+        return (
+            self._obs(obs),
+            torch.as_tensor(reward, device=self.device).to(self.dtype),
+            torch.as_tensor(terminated, device=self.device),
+            torch.as_tensor(truncated, device=self.device),
+            None,
+            info,
+        )
 
     def close(self) -> None:
         self.env.close()

@@ -157,7 +157,8 @@ def interior_point(
         nu = torch.zeros_like(b)
     done = torch.zeros(B, dtype=torch.bool, device=h.device)
     iters = torch.zeros(B, dtype=torch.long, device=h.device)
-    for _ in range(max_iter):
+    # max_iter steps, with a convergence test before each and one after the last.
+    for it in range(max_iter + 1):
         r_d = _mv(Q, z) + q + _mtv(G, lam)
         if A is not None:
             r_d = r_d + _mtv(A, nu)
@@ -174,7 +175,7 @@ def interior_point(
         )
         ok = ok & torch.isfinite(z).all(-1)
         done = done | ok
-        if bool(done.all()):
+        if it == max_iter or bool(done.all()):
             break
         iters = iters + (~done).long()
         w = lam / s
@@ -336,6 +337,7 @@ def _solve(qp: QP, opt: NativeOptions) -> NativeSolution:
     delta = opt.resolved_delta(dtype)
     status = torch.full((B,), SOLVED, dtype=torch.long, device=device)
     violated = torch.zeros(B, m, dtype=torch.bool, device=device)
+    uncertain = torch.zeros(B, dtype=torch.bool, device=device)
     rho = torch.zeros(B, dtype=dtype, device=device)
     if m > 0:
         res = interior_point(Q, q, G, h, A, b, tol, opt.max_iter)
@@ -361,12 +363,12 @@ def _solve(qp: QP, opt: NativeOptions) -> NativeSolution:
             relaxed = viol_sub.any(-1)
             violated = violated.index_copy(0, idx, viol_sub & relaxed[:, None])
             rho = rho.index_copy(0, idx, torch.where(relaxed, rho_sub, torch.zeros_like(rho_sub)))
-            sub_status = torch.where(
-                eres.converged,
-                torch.where(relaxed, RELAXED, SOLVED),
-                torch.full_like(relaxed, FAILED, dtype=torch.long),
-            )
+            # Unconverged elastic solves are kept only if their polished point passes
+            # the KKT check below (the interior point can stall on these badly scaled
+            # problems while its active-set guess is already right).
+            sub_status = torch.where(relaxed, RELAXED, SOLVED)
             status = status.index_copy(0, idx, sub_status.long())
+            uncertain = uncertain.index_copy(0, idx, ~eres.converged)
     else:
         z = torch.zeros(B, n, dtype=dtype, device=device)
         lam = torch.zeros(B, 0, dtype=dtype, device=device)
@@ -393,6 +395,9 @@ def _solve(qp: QP, opt: NativeOptions) -> NativeSolution:
     # Certify what is returned: a "solved" point must be feasible.
     feas_scale = 1.0 + (h.abs().amax(-1) if m else torch.zeros_like(primal))
     status = torch.where((status == SOLVED) & (primal > 1e2 * tol * feas_scale), FAILED, status)
+    if bool(uncertain.any()):
+        ok = polished & _elastic_kkt(G, h, z, lam, r_d, primal, violated, rho, q, tol)
+        status = torch.where(uncertain & ~ok, FAILED, status)
     info = QPInfo(
         status=status,
         iterations=iters,
@@ -404,6 +409,28 @@ def _solve(qp: QP, opt: NativeOptions) -> NativeSolution:
         polished=polished,
     )
     return NativeSolution(z, info, factor, mu, nu, violated, rho)
+
+
+def _elastic_kkt(
+    G: Tensor, h: Tensor, z: Tensor, lam: Tensor, r_d: Tensor, primal: Tensor,
+    violated: Tensor, rho: Tensor, q: Tensor, tol: float,
+) -> Tensor:
+    """Whether z, λ satisfy the KKT conditions of ``min f(z) + ρ·Σ max(0, Gz − h)``.
+
+    Violated rows (Gz > h) carry λ = ρ, the others 0 ≤ λ ≤ ρ (no cap where ρ = 0, the
+    plain QP) with complementary slackness; with stationarity (``r_d``) and feasibility
+    of the other rows (``primal``) that certifies the unique minimiser (Q ≻ 0).
+    """
+    scale = 1.0 + torch.maximum(h.abs().amax(-1), q.abs().amax(-1))
+    scale_d = scale + rho
+    slack = h - _mv(G, z)
+    free = torch.where(violated, torch.zeros_like(lam), lam)
+    cap = torch.where(rho > 0, rho, torch.full_like(rho, float("inf")))[:, None]
+    ok = (r_d.abs().amax(-1) <= 1e2 * tol * scale_d) & (primal <= 1e2 * tol * scale)
+    ok = ok & (free.amin(-1) >= 0) & (free <= cap * (1 + 1e-9)).all(-1)
+    ok = ok & ((free * slack.clamp_min(0)).amax(-1) <= 1e2 * tol * scale_d)
+    ok = ok & torch.where(violated, slack < 0, torch.ones_like(violated)).all(-1)
+    return ok
 
 
 def _polish(

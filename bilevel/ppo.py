@@ -512,7 +512,21 @@ class PPO:
 
     # ------------------------------------------------------------------ loop
     def iterate(self) -> dict[str, float]:
-        """One collect + update. Returns a flat dict of statistics (see the README)."""
+        """One collect + update. Returns a flat dict of floats:
+
+        - ``steps``, ``iteration``, ``fps`` (steps per second of this iteration),
+          ``time/collect``, ``time/update``, ``learning_rate``, ``reward_mean`` (of the
+          possibly scaled rewards);
+        - ``loss/policy``, ``loss/value``, ``loss/entropy``, ``loss/projection``,
+          ``loss/total``, ``old_approx_kl``, ``clipfrac``, ``grad_norm`` (means over the
+          minibatch updates), ``approx_kl`` (of the last minibatch), ``num_updates``,
+          ``early_stop``, ``explained_variance``, ``policy_std``;
+        - ``episode/<key>``: mean of each ``info["episode_metrics"]`` entry over the episodes
+          that finished during the rollout (absent when none did), ``episode/count``;
+        - with a lower level: ``lower/unsolved_frac`` (status != solved),
+          ``lower/relaxed_frac``, ``lower/failed_frac`` and ``lower/active_mean`` (active
+          inequality rows per instance) over the executed actions' QPs.
+        """
         cfg = self.config
         start = time.perf_counter()
         if cfg.anneal_lr and self.total_steps:

@@ -1,0 +1,127 @@
+"""Parameters of the DQCT team, the lower level and the reward, validated on construction."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass, field, fields
+from typing import Any
+
+
+def _positive(obj: Any, *names: str) -> None:
+    for name in names:
+        value = getattr(obj, name)
+        if not isinstance(value, (int, float)) or not math.isfinite(value) or value <= 0:
+            raise ValueError(f"{type(obj).__name__}.{name} must be > 0, got {value!r}")
+
+
+def _non_negative(obj: Any, *names: str) -> None:
+    for name in names:
+        value = getattr(obj, name)
+        if not isinstance(value, (int, float)) or not math.isfinite(value) or value < 0:
+            raise ValueError(f"{type(obj).__name__}.{name} must be ≥ 0, got {value!r}")
+
+
+@dataclass(frozen=True)
+class TeamParams:
+    """Robot team (DESIGN §4 defaults): link, footprints and anisotropic velocity limits."""
+
+    link_length: float = 1.10  # L, distance between the robot centres (m)
+    payload_length: float = 1.143  # 45 in
+    payload_width: float = 0.102  # 4 in
+    robot_length: float = 0.65  # Go1 body
+    robot_width: float = 0.30
+    vx_max: float = 0.8  # forward speed limit in each robot's frame (m/s)
+    vy_max: float = 0.4  # lateral speed limit (2:1, CHAMP Go1 gait config)
+    omega_max: float = 1.0  # yaw-rate limit of each robot and heading rate (rad/s)
+
+    def __post_init__(self) -> None:
+        _positive(self, *(f.name for f in fields(self)))
+
+
+@dataclass(frozen=True)
+class LowerParams:
+    """The DQCT lower-level QP (DESIGN §4)."""
+
+    alpha: float = 0.5  # control-barrier rate: n·v ≥ −α (d − d_safe)/Δt
+    d_safe: float = 0.05  # safety margin kept from walls (m)
+    yaw_weight: float = 0.05  # ε, weight of the robots' own yaw-rate tracking
+    walls_per_body: int = 2  # nearest walls given collision rows, per body
+    omega_payload_max: float = 1.0  # limit on the payload's turn rate (rad/s)
+
+    def __post_init__(self) -> None:
+        _positive(self, "alpha", "d_safe", "yaw_weight", "omega_payload_max")
+        if self.alpha > 1:
+            raise ValueError(f"LowerParams.alpha must be in (0, 1], got {self.alpha}")
+        if not isinstance(self.walls_per_body, int) or self.walls_per_body < 1:
+            raise ValueError(
+                f"LowerParams.walls_per_body must be a positive int, got {self.walls_per_body!r}"
+            )
+
+
+@dataclass(frozen=True)
+class RewardParams:
+    """Dense version of the paper's Eq. 6: −time + λ₁ progress + λ₂ Σ(vₓ − |v_y|)."""
+
+    time_penalty: float = 0.02  # per step
+    progress: float = 10.0  # λ₁ per metre of geodesic progress
+    forward_motion: float = 0.02  # λ₂ per (m/s) of Σ_k (v_x,k − |v_y,k|), per step
+    success_bonus: float = 10.0
+    collision_penalty: float = 10.0
+
+    def __post_init__(self) -> None:
+        _non_negative(self, *(f.name for f in fields(self)))
+
+
+@dataclass(frozen=True)
+class SimParams:
+    """Simulation settings."""
+
+    dt: float = 0.1  # 10 Hz, as the paper
+    time_limit: float = 30.0  # s
+    goal_tolerance: float = 0.2  # m
+    tracking_tau: float = 0.0  # first-order lag of the locomotion controller (0 = ideal)
+    tracking_noise: float = 0.0  # std of velocity noise (m/s, rad/s)
+    ray_range: float = 3.0  # m
+    payload_rays: int = 16
+    robot_rays: int = 8
+    team: TeamParams = field(default_factory=TeamParams)
+    lower: LowerParams = field(default_factory=LowerParams)
+    reward: RewardParams = field(default_factory=RewardParams)
+
+    def __post_init__(self) -> None:
+        _positive(self, "dt", "time_limit", "goal_tolerance", "ray_range")
+        _non_negative(self, "tracking_tau", "tracking_noise")
+        for name in ("payload_rays", "robot_rays"):
+            value = getattr(self, name)
+            if not isinstance(value, int) or value < 0:
+                raise ValueError(f"SimParams.{name} must be an int ≥ 0, got {value!r}")
+
+    @property
+    def max_steps(self) -> int:
+        return int(round(self.time_limit / self.dt))
+
+    @classmethod
+    def from_dict(cls, cfg: dict[str, Any] | None) -> SimParams:
+        """Build from a (Hydra) mapping; unknown keys raise with the valid ones listed."""
+        cfg = dict(cfg or {})
+        nested = {"team": TeamParams, "lower": LowerParams, "reward": RewardParams}
+        kwargs: dict[str, Any] = {}
+        valid = {f.name for f in fields(cls)}
+        for key, value in cfg.items():
+            if key not in valid:
+                raise ValueError(f"unknown sim parameter {key!r}; valid: {sorted(valid)}")
+            if key in nested:
+                sub = nested[key]
+                sub_valid = {f.name for f in fields(sub)}
+                bad = set(value) - sub_valid
+                if bad:
+                    raise ValueError(
+                        f"unknown {key} parameter(s) {sorted(bad)}; valid: {sorted(sub_valid)}"
+                    )
+                kwargs[key] = sub(**dict(value))
+            else:
+                kwargs[key] = value
+        return cls(**kwargs)
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)

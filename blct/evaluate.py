@@ -1,0 +1,126 @@
+"""Evaluate a controller on a scenario's fixed test instances (one episode each).
+
+A *controller* is any callable ``(obs, context) -> action`` on a batch; the learned
+policies are wrapped by :func:`policy_controller`. Planning time is the wall time the
+controller spends producing the team's actions (per decision, and summed per episode);
+execution time is simulated time to the goal; path length is the payload centre's.
+Timing, execution time and length are reported over successful episodes.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from . import scenarios
+from .config import SimParams
+from .sim import DQCTSim
+
+Controller = Callable[[Tensor, Any], Tensor]
+
+
+@dataclass
+class EvalResult:
+    """Per-instance outcomes plus the aggregated metrics of an evaluation."""
+
+    scenario: str
+    success: np.ndarray  # (I,) bool
+    collision: np.ndarray
+    timeout: np.ndarray
+    execution_time: np.ndarray  # s
+    path_length: np.ndarray  # m
+    planning_time: np.ndarray  # s per episode (controller wall time)
+    decisions: np.ndarray  # decisions per episode
+    solvable: np.ndarray  # (I,) bool tags of the instances
+    trajectories: list[np.ndarray] = field(default_factory=list)
+
+    def summary(self) -> dict[str, float]:
+        ok = self.success
+        per_decision = self.planning_time / np.maximum(self.decisions, 1)
+
+        def over_success(x: np.ndarray) -> float:
+            return float(x[ok].mean()) if ok.any() else float("nan")
+
+        solv = self.solvable
+        return {
+            "instances": int(ok.size),
+            "success_rate": float(ok.mean()),
+            "success_rate_solvable": float(ok[solv].mean()) if solv.any() else float("nan"),
+            "collision_rate": float(self.collision.mean()),
+            "timeout_rate": float(self.timeout.mean()),
+            "planning_time_per_decision_s": float(per_decision.mean()),
+            "planning_time_per_episode_s": over_success(self.planning_time),
+            "execution_time_s": over_success(self.execution_time),
+            "path_length_m": over_success(self.path_length),
+        }
+
+
+def policy_controller(ppo: Any, deterministic: bool = True) -> Controller:
+    """Wrap a trained :class:`bilevel.ppo.PPO` (with its observation normaliser)."""
+
+    def act(obs: Tensor, context: Any) -> Tensor:
+        return ppo.predict(obs, context, deterministic=deterministic)
+
+    return act
+
+
+@torch.no_grad()
+def evaluate(
+    controller: Controller,
+    scenario: str,
+    params: SimParams | None = None,
+    instances: list[scenarios.Layout] | None = None,
+    record: bool = False,
+    device: str = "cpu",
+) -> EvalResult:
+    """Run one episode per test instance (all in one batch) and collect the metrics."""
+    layouts = instances if instances is not None else scenarios.test_set(scenario)
+    pool = scenarios.stack(layouts)
+    params = params or SimParams()
+    I = len(layouts)
+    sim = DQCTSim(pool, I, params, fixed_assignment=True, device=device)
+    obs, context = sim.reset(seed=0)
+    finished = torch.zeros(I, dtype=torch.bool)
+    out = {k: np.zeros(I) for k in ("success", "collision", "timeout", "execution_time",
+                                    "path_length")}
+    planning = np.zeros(I)
+    decisions = np.zeros(I)
+    trails: list[list[np.ndarray]] = [[sim.state[i].cpu().numpy()] for i in range(I)]
+    for _ in range(params.max_steps + 1):
+        active = ~finished
+        n_active = int(active.sum())
+        t0 = time.perf_counter()
+        action = controller(obs, context)
+        elapsed = time.perf_counter() - t0
+        planning[active.numpy()] += elapsed / max(n_active, 1)
+        decisions[active.numpy()] += 1
+        obs, _, term, trunc, context, info = sim.step(action)
+        done = (term | trunc).cpu() & active
+        if record:  # envs that just finished were reset: their last pose is not kept
+            for i in (active & ~done).nonzero().squeeze(-1).tolist():
+                trails[i].append(sim.state[i].cpu().numpy())
+        if bool(done.any()):
+            m = info["episode_metrics"]
+            for key in out:
+                out[key][done.numpy()] = m[key].cpu().numpy()[done.numpy()]
+            finished |= done
+        if bool(finished.all()):
+            break
+    return EvalResult(
+        scenario=scenario,
+        success=out["success"].astype(bool),
+        collision=out["collision"].astype(bool),
+        timeout=out["timeout"].astype(bool),
+        execution_time=out["execution_time"],
+        path_length=out["path_length"],
+        planning_time=planning,
+        decisions=decisions,
+        solvable=np.array([lay.solvable for lay in layouts]),
+        trajectories=[np.stack(t) for t in trails] if record else [],
+    )

@@ -1,0 +1,295 @@
+"""The batched DQCT simulator: tensors in, tensors out, every environment in lock-step.
+
+It implements :class:`bilevel.envs.BatchedEnv`, so PPO trains on it directly; the
+gymnasium adapters in :mod:`blct.envs` wrap it. Each environment runs one map instance
+from a pool (a :class:`~blct.scenarios.LayoutBatch`); on autoreset it draws a new one.
+
+The action is the command *to execute* ``z = (v_x, v_y, ω_p, ω₁, ω₂)`` (payload-frame
+linear velocity). With a lower level in the policy it is already the QP's projection;
+the simulator additionally saturates it uniformly so each robot's own-frame limits hold
+(the locomotion controller cannot exceed them), which is a no-op for projected commands
+and the "velocity box only" clip of the plain-RL baseline.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import torch
+from torch import Tensor
+
+from .config import SimParams
+from .geometry import box_box_distance, boxes_overlap, cast_rays
+from .kinematics import (
+    integrate,
+    payload_twist_from_robots,
+    robot_frame_velocities,
+    robot_positions,
+    robot_velocity_matrix,
+    team_boxes,
+)
+from .lower_level import constraint_rows
+from .scenarios import LayoutBatch
+
+
+class DQCTSim:
+    """Batched dual-quadruped transport (see the module docstring).
+
+    Args:
+        pool: the map instances environments draw from.
+        num_envs: number of parallel environments.
+        params: simulation, team, lower-level and reward parameters.
+        seed: seed of instance draws and tracking noise.
+        fixed_assignment: environment i always runs instance ``i % len(pool)`` (for
+            evaluation on a fixed test set) instead of random draws.
+        device / dtype: where and in what precision to simulate.
+    """
+
+    metadata_fps = 10
+
+    def __init__(
+        self,
+        pool: LayoutBatch,
+        num_envs: int,
+        params: SimParams | None = None,
+        seed: int = 0,
+        fixed_assignment: bool = False,
+        device: str | torch.device = "cpu",
+        dtype: torch.dtype = torch.float32,
+    ) -> None:
+        if not isinstance(num_envs, int) or num_envs < 1:
+            raise ValueError(f"num_envs must be a positive int, got {num_envs!r}")
+        self.params = params or SimParams()
+        self.device = torch.device(device)
+        self.dtype = dtype
+        self.pool = pool.to(self.device, dtype)
+        self.num_envs = num_envs
+        self.fixed_assignment = fixed_assignment
+        self.generator = torch.Generator(device="cpu").manual_seed(seed)
+        p = self.params
+        self.ray_dirs = self._ray_directions()
+        self.obs_dim = 2 + 1 + 2 + 2 + 4 + 5 + self.ray_dirs.shape[0]
+        self.act_dim = 5
+        self.action_scale = torch.tensor(
+            [p.team.vx_max, p.team.vy_max, p.lower.omega_payload_max, p.team.omega_max,
+             p.team.omega_max], dtype=dtype, device=self.device)
+        self._D = robot_velocity_matrix(p.team.link_length, dtype, self.device)
+        N = num_envs
+        z = lambda *s: torch.zeros(*s, dtype=dtype, device=self.device)  # noqa: E731
+        self.state = z(N, 5)
+        self.last_cmd = z(N, 5)
+        self.robot_vel = z(N, 2, 2)
+        self.index = torch.zeros(N, dtype=torch.long, device=self.device)
+        self.steps = torch.zeros(N, dtype=torch.long, device=self.device)
+        self.ep_return = z(N)
+        self.path_length = z(N)
+        self.prev_dist = z(N)
+        self._draws = 0
+
+    # ------------------------------------------------------------------ set-up
+    def _ray_directions(self) -> Tensor:
+        """(R, 3): (body index, angle in the body's frame) of every range ray."""
+        p = self.params
+        rows = [(0, 2 * math.pi * i / p.payload_rays) for i in range(p.payload_rays)]
+        for b in (1, 2):
+            rows += [(b, 2 * math.pi * i / p.robot_rays) for i in range(p.robot_rays)]
+        return torch.tensor(rows, dtype=self.dtype, device=self.device).reshape(-1, 2)
+
+    def _draw(self, envs: Tensor) -> Tensor:
+        if self.fixed_assignment:
+            return envs % len(self.pool)
+        self._draws += 1
+        draw = torch.randint(len(self.pool), (envs.numel(),), generator=self.generator)
+        return draw.to(self.device)
+
+    def _reset_envs(self, envs: Tensor) -> None:
+        if envs.numel() == 0:
+            return
+        self.index[envs] = self._draw(envs)
+        self.state[envs] = self.pool.start[self.index[envs]]
+        self.last_cmd[envs] = 0
+        self.robot_vel[envs] = 0
+        self.steps[envs] = 0
+        self.ep_return[envs] = 0
+        self.path_length[envs] = 0
+        self.prev_dist[envs] = self.geodesic(self.state[envs, :2], self.index[envs])
+
+    # ------------------------------------------------------------------ queries
+    def walls(self) -> tuple[Tensor, Tensor]:
+        return self.pool.walls[self.index], self.pool.wall_mask[self.index]
+
+    def goal(self) -> Tensor:
+        return self.pool.goal[self.index]
+
+    def geodesic(self, points: Tensor, index: Tensor) -> Tensor:
+        return self.pool.geodesic(index, points)
+
+    def context(self) -> dict[str, Tensor]:
+        """The lower level's constraint rows at the current state."""
+        walls, mask = self.walls()
+        return constraint_rows(self.state, walls, mask, self.params)
+
+    def bodies(self) -> Tensor:
+        return team_boxes(self.state, self.params.team)
+
+    def collided(self) -> Tensor:
+        """Exact separating-axis overlap of any body with any wall, (N,)."""
+        walls, mask = self.walls()
+        hit = boxes_overlap(self.bodies()[:, :, None], walls[:, None])
+        return (hit & mask[:, None]).flatten(1).any(-1)
+
+    def clearance(self) -> Tensor:
+        """Smallest signed distance of any body to any wall, (N,)."""
+        walls, mask = self.walls()
+        d, *_ = box_box_distance(self.bodies()[:, :, None], walls[:, None])
+        d = torch.where(mask[:, None], d, torch.full_like(d, float("inf")))
+        return d.flatten(1).amin(-1)
+
+    def observe(self) -> Tensor:
+        """Rotation-invariant observation (N, obs_dim); see :attr:`obs_dim`."""
+        p = self.params
+        st = self.state
+        th = st[:, 2]
+        c, s = torch.cos(th), torch.sin(th)
+        goal = self.goal() - st[:, :2]
+        goal_local = torch.stack([c * goal[:, 0] + s * goal[:, 1],
+                                  -s * goal[:, 0] + c * goal[:, 1]], -1)
+        dist = self.geodesic(st[:, :2], self.index)
+        # Direction of steepest geodesic descent (central differences), payload frame.
+        eps = 0.1
+        ex = st.new_tensor([eps, 0.0])
+        ey = st.new_tensor([0.0, eps])
+        gx = self.geodesic(st[:, :2] + ex, self.index) - self.geodesic(st[:, :2] - ex, self.index)
+        gy = self.geodesic(st[:, :2] + ey, self.index) - self.geodesic(st[:, :2] - ey, self.index)
+        g = -torch.stack([gx, gy], -1)
+        g = g / g.norm(dim=-1, keepdim=True).clamp_min(1e-6)
+        g_local = torch.stack([c * g[:, 0] + s * g[:, 1], -s * g[:, 0] + c * g[:, 1]], -1)
+        rel = st[:, 3:5] - th[:, None]
+        heading = torch.cat([torch.cos(rel), torch.sin(rel)], -1)
+        rays = self.ranges() / p.ray_range
+        return torch.cat([
+            goal_local / 5.0, (dist / 5.0)[:, None], torch.stack([c, s], -1), g_local,
+            heading, self.last_cmd / self.action_scale, rays,
+        ], -1)
+
+    def ranges(self) -> Tensor:
+        """Range readings (N, R) of the rays from the payload and both robots."""
+        bodies = self.bodies()
+        body = self.ray_dirs[:, 0].long()
+        origin = bodies[:, body, :2]  # (N, R, 2)
+        angle = bodies[:, body, 2] + self.ray_dirs[:, 1]
+        dirs = torch.stack([torch.cos(angle), torch.sin(angle)], -1)
+        walls, mask = self.walls()
+        return cast_rays(origin, dirs, walls, mask, self.params.ray_range)
+
+    # ------------------------------------------------------------------ dynamics
+    def saturate(self, z: Tensor) -> Tensor:
+        """Scale commands uniformly so every robot's own-frame limits hold."""
+        t = self.params.team
+        v = robot_frame_velocities(self.state, z, t.link_length)  # (N, 2, 2)
+        ratio = torch.stack([
+            v[..., 0].abs().amax(-1) / t.vx_max,
+            v[..., 1].abs().amax(-1) / t.vy_max,
+            z[:, 3:5].abs().amax(-1) / t.omega_max,
+            z[:, 2].abs() / self.params.lower.omega_payload_max,
+        ], -1).amax(-1)
+        return z / ratio.clamp_min(1.0)[:, None]
+
+    def _track(self, z: Tensor) -> Tensor:
+        """Optional locomotion model: first-order lag and noise on each robot's velocity."""
+        p = self.params
+        if p.tracking_tau <= 0 and p.tracking_noise <= 0:
+            return z
+        v_cmd = torch.einsum("kij,nj->nki", self._D, z)
+        gain = 1.0 if p.tracking_tau <= 0 else 1.0 - math.exp(-p.dt / p.tracking_tau)
+        v = self.robot_vel + gain * (v_cmd - self.robot_vel)
+        if p.tracking_noise > 0:
+            noise = torch.randn(v.shape, generator=self.generator).to(v)
+            v = v + p.tracking_noise * noise
+        self.robot_vel = v
+        twist = payload_twist_from_robots(v, p.team.link_length)
+        return torch.cat([twist, z[:, 3:5]], -1)
+
+    # ------------------------------------------------------------------ API
+    def reset(self, seed: int | None = None) -> tuple[Tensor, dict[str, Tensor]]:
+        if seed is not None:
+            self.generator.manual_seed(seed)
+        self._reset_envs(torch.arange(self.num_envs, device=self.device))
+        return self.observe(), self.context()
+
+    def step(self, action: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor, dict, dict[str, Any]]:
+        action = self._check_action(action)
+        p = self.params
+        z = self.saturate(action)
+        z_exec = self._track(z)
+        old_xy = self.state[:, :2]
+        self.state = integrate(self.state, z_exec, p.dt)
+        self.last_cmd = z
+        self.steps += 1
+        moved = (self.state[:, :2] - old_xy).norm(dim=-1)
+        self.path_length += moved
+        dist = self.geodesic(self.state[:, :2], self.index)
+        to_goal = (self.goal() - self.state[:, :2]).norm(dim=-1)
+        success = to_goal <= p.goal_tolerance
+        collision = self.collided() & ~success
+        truncated = (self.steps >= p.max_steps) & ~success & ~collision
+        terminated = success | collision
+        v = robot_frame_velocities(self.state, z, p.team.link_length)
+        r = p.reward
+        reward = (
+            -r.time_penalty
+            + r.progress * (self.prev_dist - dist)
+            + r.forward_motion * (v[..., 0] - v[..., 1].abs()).sum(-1)
+            + r.success_bonus * success.to(self.dtype)
+            - r.collision_penalty * collision.to(self.dtype)
+        )
+        self.prev_dist = dist
+        self.ep_return += reward
+        done = terminated | truncated
+        info: dict[str, Any] = {}
+        if bool(done.any()):
+            info["final_obs"] = self.observe()
+            info["episode_metrics"] = {
+                "success": success.to(self.dtype),
+                "collision": collision.to(self.dtype),
+                "timeout": truncated.to(self.dtype),
+                "return": self.ep_return.clone(),
+                "length": self.steps.to(self.dtype),
+                "execution_time": self.steps.to(self.dtype) * p.dt,
+                "path_length": self.path_length.clone(),
+                "instance": self.index.to(self.dtype),
+            }
+            self._reset_envs(done.nonzero().squeeze(-1))
+        return self.observe(), reward, terminated, truncated, self.context(), info
+
+    def _check_action(self, action: Tensor) -> Tensor:
+        if not isinstance(action, Tensor):
+            raise TypeError(f"action must be a torch.Tensor, got {type(action).__name__}")
+        if action.shape != (self.num_envs, self.act_dim):
+            raise ValueError(
+                f"action must have shape ({self.num_envs}, {self.act_dim}), "
+                f"got {tuple(action.shape)}"
+            )
+        bad = ~torch.isfinite(action).all(-1)
+        if bool(bad.any()):
+            envs = bad.nonzero().squeeze(-1).tolist()
+            raise ValueError(f"action contains NaN or inf for environment(s) {envs[:10]}")
+        return action.to(device=self.device, dtype=self.dtype)
+
+    def state_dict(self) -> dict[str, Any]:
+        return {
+            "state": self.state, "last_cmd": self.last_cmd, "robot_vel": self.robot_vel,
+            "index": self.index, "steps": self.steps, "ep_return": self.ep_return,
+            "path_length": self.path_length, "prev_dist": self.prev_dist,
+            "generator": self.generator.get_state(),
+        }
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        for key in ("state", "last_cmd", "robot_vel", "index", "steps", "ep_return",
+                    "path_length", "prev_dist"):
+            setattr(self, key, state[key].to(self.device).clone())
+        self.generator.set_state(state["generator"])
+
+    def robot_positions(self) -> Tensor:
+        return robot_positions(self.state, self.params.team.link_length)

@@ -1,0 +1,29 @@
+# Train BLCT on a scenario and evaluate it on the scenario's 100 fixed test instances.
+#   python examples/dqct.py +scenario=left                       # BLCT (QP lower level)
+#   python examples/dqct.py +scenario=left lower.gradient=implicit
+#   python examples/dqct.py +scenario=left lower=none            # plain-RL baseline
+#   python examples/dqct.py +scenario=left mode=eval checkpoint=runs/.../checkpoints/best.pt
+defaults:
+  - lower: qp
+  - train: default
+  - _self_
+
+mode: train          # train | eval
+checkpoint: null     # mode=eval: the checkpoint to evaluate
+resume: null         # a run folder (or its checkpoints/last.pt) to continue training
+seed: 0
+device: cpu          # cpu | cuda
+threads: 2           # torch intra-op threads
+sim: {}              # overrides of blct.config.SimParams, e.g. sim.reward.progress=5
+eval:
+  enabled: true
+  gif: true          # write a GIF of one test episode
+
+hydra:
+  run:
+    dir: runs/${oc.select:scenario.name,none}/${lower.name}-${lower.gradient}/${now:%Y-%m-%d_%H-%M-%S}
+  sweep:
+    dir: multirun/${now:%Y-%m-%d_%H-%M-%S}
+    subdir: ${oc.select:scenario.name,none}-${lower.name}-${lower.gradient}-seed${seed}
+  job:
+    chdir: false

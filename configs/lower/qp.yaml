@@ -1,0 +1,6 @@
+# The DQCT lower level: each command is projected onto the anisotropic velocity limits
+# and the collision constraints by a QP (blct.lower_level).
+name: qp
+gradient: detached   # detached (the paper's BLCT) | straight_through | implicit
+backend: native      # native | cvxpylayers (reference, slow)
+projection_coef: 0.0 # weight of the projection-residual penalty ||z*(mu) - mu||^2

@@ -1,0 +1,4 @@
+# The left scenario: training instances from its seeded generator (a pool drawn once),
+# evaluation on its 100 fixed test instances (never drawn in training).
+name: left
+pool_size: 256       # training instances generated once and drawn at every reset

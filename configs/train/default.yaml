@@ -1,0 +1,18 @@
+# PPO on the batched simulator. About 6 minutes on a 2-core laptop CPU.
+total_steps: 400000
+num_envs: 64
+num_steps: 128           # steps per env per rollout
+update_epochs: 5
+num_minibatches: 8
+learning_rate: 3.0e-4
+gamma: 0.99
+gae_lambda: 0.95
+clip_coef: 0.2
+ent_coef: 0.0
+vf_coef: 0.5
+max_grad_norm: 0.5
+norm_obs: true
+norm_reward: true
+hidden: [128, 128]
+init_log_std: -0.5
+checkpoint_every: 10     # iterations between periodic checkpoints

@@ -1,0 +1,18 @@
+# A tiny end-to-end run for CI: a few iterations, not a success threshold.
+total_steps: 1024
+num_envs: 8
+num_steps: 32
+update_epochs: 2
+num_minibatches: 2
+learning_rate: 3.0e-4
+gamma: 0.99
+gae_lambda: 0.95
+clip_coef: 0.2
+ent_coef: 0.0
+vf_coef: 0.5
+max_grad_norm: 0.5
+norm_obs: true
+norm_reward: true
+hidden: [32, 32]
+init_log_std: -0.5
+checkpoint_every: 2
