@@ -17,8 +17,11 @@ Algorithm, per batch:
    then exact to rounding, not just to the interior-point tolerance.
 3. **Elastic fallback**: instances the interior point could not solve are re-solved as
    ``min ½zᵀQz + qᵀz + ρ·Σ max(0, Gz − h)`` (ℓ1 slacks), and flagged ``RELAXED`` when
-   the slacks are non-zero. Nothing raises for the batch; hopeless instances are flagged
-   ``FAILED`` and get zero gradients.
+   the slacks are non-zero. Rows carried at the fixed multiplier ρ must stay violated
+   at the polished point and binding multipliers may not exceed ρ; an elastic solve that
+   hit ``max_iter`` is kept only if its polished point passes the elastic KKT conditions.
+   Nothing raises for the batch; hopeless instances are flagged ``FAILED`` and get zero
+   gradients.
 
 Backward (implicit differentiation): the KKT system of step 2 at the solution,
 ``[Q Aᵀ Cᵀ; A 0 0; C 0 0] [z; ν; μ] = [−q′; b; d]`` with C the binding rows, is
@@ -351,7 +354,10 @@ def _solve(qp: QP, opt: NativeOptions) -> NativeSolution:
             ez = eres.z[:, :n]
             resid = _mv(G[idx], ez) - h[idx]
             feas_tol = 10 * tol * (1.0 + h[idx].abs().amax(-1, keepdim=True))
-            viol_sub = slack > feas_tol
+            # Violated: the slack variable t is clearly positive *and* its row t ≥ 0 is
+            # not binding (t > its multiplier ρ − λ, the same test as λ > s for the
+            # other rows); a row the elastic solution holds tight (t ≈ 0, λ < ρ) is not.
+            viol_sub = (slack > feas_tol) & (slack > eres.lam[:, m:])
             tight_sub = (~viol_sub) & (eres.lam[:, :m] > eres.s[:, :m])
             z = z.index_copy(0, idx, ez)
             lam = lam.index_copy(0, idx, eres.lam[:, :m].clamp(max=rho_sub[:, None]))
@@ -459,6 +465,8 @@ def _polish(
         zp, nup, mup = _binding_solve(factor, q_eff, h, b, opt.refine_steps)
         return zp, lam, mup, nup, usable & torch.isfinite(zp).all(-1), active, factor
     scale = 1.0 + torch.maximum(h.abs().amax(-1), q.abs().amax(-1))
+    relaxed = violated.any(-1)
+    cap = torch.where(relaxed, rho, torch.full_like(rho, float("inf")))[:, None]
 
     def attempt(binding: Tensor):
         factor = binding_kkt(Q, G, A, binding, delta)
@@ -468,8 +476,12 @@ def _polish(
         if A is not None:
             worst = torch.maximum(worst, (_mv(A, zp) - b).abs().amax(-1))
         feas = (worst <= 10 * tol * scale) & torch.isfinite(zp).all(-1) & usable
+        # Elastic instances: rows carried at the fixed multiplier ρ must stay violated.
+        feas = feas & torch.where(violated, slack > 0, torch.ones_like(violated)).all(-1)
         lam_full = torch.zeros_like(lam).scatter_add(1, factor.idx, mup * factor.mask)
         dual = lam_full.amin(-1) >= -10 * tol * scale
+        # ... and their binding rows' multipliers may not exceed ρ (else t > 0 pays).
+        dual = dual & (lam_full <= cap * (1 + 1e-9) + 10 * tol * scale[:, None]).all(-1)
         return zp, nup, lam_full, slack, feas, dual, factor
 
     zp1, nu1, lam1, slack1, feas1, dual1, factor1 = attempt(active)

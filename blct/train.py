@@ -29,6 +29,7 @@ from .sim import DQCTSim
 
 CHECKPOINT_VERSION = 1
 LOWER_MODES = ("detached", "straight_through", "implicit")
+VALIDATION_SEED = 1_000_003  # training-pool seeds are the run seeds (small integers)
 
 
 class CheckpointError(RuntimeError):
@@ -135,13 +136,15 @@ def train(cfg: dict[str, Any], run_dir: Path) -> PPO:
     sim = make_training_sim(cfg)
     ppo = PPO(build_policy(cfg, sim), sim, ppo_config(cfg))
     ckpt_dir = run_dir / "checkpoints"
-    best = -math.inf
+    best = (-math.inf, -math.inf)
     if cfg.get("resume"):
         blob = load_checkpoint(cfg["resume"])
         restore(ppo, blob, cfg)
-        best = float(blob.get("best_success", -math.inf))
+        best = tuple(blob.get("best_key", best))
     total = int(cfg["train"]["total_steps"])
     ppo.total_steps = total
+    validation = validation_set(cfg)
+    every = int(cfg["train"]["eval_every"])
     metrics_path = run_dir / "metrics.csv"
     writer = _tensorboard(run_dir)
     fields: list[str] | None = None
@@ -156,9 +159,22 @@ def train(cfg: dict[str, Any], run_dir: Path) -> PPO:
         if not math.isnan(success):
             smoothed = success if math.isnan(smoothed) else 0.7 * smoothed + 0.3 * success
         stats["episode/success_smoothed"] = smoothed
+        last = ppo.global_step >= total
+        if ppo.iteration % every == 0 or last:
+            # Held-out validation maps (a training-generator stream, not the test set)
+            # choose the best checkpoint: training success is too noisy for that.
+            val = evaluate(policy_controller(ppo), cfg["scenario"]["name"], ppo.env.params,
+                           instances=validation, device=cfg.get("device", "cpu")).summary()
+            stats["val/success_rate"] = val["success_rate"]
+            stats["val/execution_time_s"] = val["execution_time_s"]
+            key = (val["success_rate"], -val["execution_time_s"]
+                   if not math.isnan(val["execution_time_s"]) else -math.inf)
+            if key > best:
+                best = key
+                save_checkpoint(ckpt_dir / "best.pt", ppo, cfg, {"best_key": list(best)})
         row = {k: v for k, v in stats.items() if isinstance(v, (int, float))}
         if fields is None:
-            fields = sorted(row)
+            fields = sorted(set(row) | {"val/success_rate", "val/execution_time_s"})
             new = not metrics_path.exists()
             with metrics_path.open("a", newline="") as f:
                 if new:
@@ -169,18 +185,22 @@ def train(cfg: dict[str, Any], run_dir: Path) -> PPO:
             for k, v in row.items():
                 writer.add_scalar(k, v, ppo.global_step)
         bar.update(min(ppo.global_step, total) - bar.n)
-        bar.set_postfix(sps=f"{stats.get('fps', 0):.0f}", success=f"{smoothed:.2f}")
-        if not math.isnan(smoothed) and smoothed > best:
-            best = smoothed
-            save_checkpoint(ckpt_dir / "best.pt", ppo, cfg, {"best_success": best})
+        bar.set_postfix(sps=f"{stats.get('fps', 0):.0f}", success=f"{smoothed:.2f}",
+                        val=f"{best[0]:.2f}")
         if ppo.iteration % int(cfg["train"]["checkpoint_every"]) == 0:
-            save_checkpoint(ckpt_dir / "last.pt", ppo, cfg, {"best_success": best})
+            save_checkpoint(ckpt_dir / "last.pt", ppo, cfg, {"best_key": list(best)})
     bar.close()
-    save_checkpoint(ckpt_dir / "last.pt", ppo, cfg, {"best_success": best})
+    save_checkpoint(ckpt_dir / "last.pt", ppo, cfg, {"best_key": list(best)})
     if writer is not None:
         writer.close()
     plot_learning_curve(metrics_path, run_dir / "learning_curve.png")
     return ppo
+
+
+def validation_set(cfg: dict[str, Any]) -> list[scenarios.Layout]:
+    """Held-out maps for checkpoint selection: a training stream no pool ever uses."""
+    n = int(cfg["train"]["val_instances"])
+    return scenarios.training_pool(cfg["scenario"]["name"], n, seed=VALIDATION_SEED)
 
 
 def _tensorboard(run_dir: Path):
@@ -231,8 +251,11 @@ def make_eval_sim(cfg: dict[str, Any], n: int) -> DQCTSim:
 
 def run_evaluation(ppo: PPO, cfg: dict[str, Any], run_dir: Path) -> dict[str, Any]:
     torch.set_num_threads(1)  # planning time is defined on one thread (DESIGN §5)
-    result: EvalResult = evaluate(policy_controller(ppo), cfg["scenario"]["name"],
-                                  sim_params(cfg), device=cfg.get("device", "cpu"))
+    name = cfg["scenario"]["name"]
+    k = (cfg.get("eval") or {}).get("instances")
+    layouts = scenarios.test_set(name)[: int(k)] if k else None
+    result: EvalResult = evaluate(policy_controller(ppo), name, sim_params(cfg),
+                                  instances=layouts, device=cfg.get("device", "cpu"))
     summary = {"scenario": cfg["scenario"]["name"],
                "lower": policy_mode(cfg["lower"]), **result.summary()}
     summary["per_instance"] = {

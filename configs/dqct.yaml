@@ -18,6 +18,7 @@ sim: {}              # overrides of blct.config.SimParams, e.g. sim.reward.progr
 eval:
   enabled: true
   gif: true          # write a GIF of one test episode
+  instances: null    # evaluate on the first k test instances only (null: all 100)
 
 hydra:
   run:

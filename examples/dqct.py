@@ -20,7 +20,15 @@ from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig, OmegaConf
 
 from blct import scenarios
-from blct.train import CheckpointError, evaluation_ppo, load_checkpoint, run_evaluation, train
+from blct.train import (
+    CheckpointError,
+    evaluation_ppo,
+    load_checkpoint,
+    policy_mode,
+    run_evaluation,
+    sim_params,
+    train,
+)
 
 CONFIGS = str(Path(__file__).resolve().parent.parent / "configs")
 
@@ -33,8 +41,14 @@ def main(cfg: DictConfig) -> None:
     if cfg.mode not in ("train", "eval"):
         print(f"mode must be 'train' or 'eval', got {cfg.mode!r}", file=sys.stderr)
         sys.exit(2)
-    scenarios.make_generator(cfg.scenario.name)  # unknown names fail here, listing the valid
     plain = OmegaConf.to_container(cfg, resolve=True)
+    try:  # bad values fail here, before any work, with the valid choices listed
+        scenarios.make_generator(cfg.scenario.name)
+        policy_mode(plain["lower"])
+        sim_params(plain)
+    except ValueError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        sys.exit(2)
     run_dir = Path(HydraConfig.get().runtime.output_dir)
     if cfg.resume:
         resume = Path(cfg.resume)

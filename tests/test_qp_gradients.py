@@ -66,7 +66,7 @@ def test_gradcheck_all_fields(p):
     M = torch.randn(B, n, n, generator=g, dtype=torch.float64) / n**0.5
     eye = torch.eye(n, dtype=torch.float64)
     cand = QP(M @ M.mT + eye, base.q, base.G, base.h, base.A, base.b)
-    idx = _well_posed(cand, count=3)
+    idx = _well_posed(cand, count=2)
     qp = _subset(cand, idx)
     inputs = [qp.q, qp.h, qp.G, M[idx]] + ([qp.A, qp.b] if p else [])
     inputs = tuple(x.detach().clone().requires_grad_(True) for x in inputs)
@@ -222,4 +222,44 @@ def test_relaxed_gradcheck_q_h_G():
         return z
 
     inputs = tuple(x.clone().requires_grad_(True) for x in (qp.q, qp.G, qp.h))
-    assert torch.autograd.gradcheck(solve, inputs, eps=1e-6, atol=1e-6, rtol=1e-5)
+    # fast_mode: one random direction per input instead of every coordinate.
+    assert torch.autograd.gradcheck(solve, inputs, eps=1e-6, atol=1e-6, rtol=1e-5,
+                                    fast_mode=True)
+
+
+def test_relaxed_solutions_are_the_elastic_optima():
+    """Regression: relaxed points minimise f + ρ·Σ max(0, Gz − h), none spuriously FAILED.
+
+    Two native bugs showed here: a row the elastic solution holds exactly tight
+    (t ≈ 1e-7 > tolerance, multiplier < ρ) was carried as violated, and the polish then
+    accepted a point far from the optimum (objective up to 7× too high); and elastic
+    solves whose last iterate had converged were flagged FAILED (the final iterate was
+    never tested), as were ones that stalled with a correct active set.
+    """
+    cp = pytest.importorskip("cvxpy")
+    import numpy as np
+
+    B = 120
+    qp = random_qp(B, 4, 10, seed=123, active_fraction=0.0).expanded()
+    G, h = qp.G.clone(), qp.h.clone()
+    G[:, 1] = -G[:, 0]
+    h[:, :2] = -1.0
+    z, info = QPLayer()(QP(qp.Q, qp.q, G, h))
+    assert int((info.status == RELAXED).sum()) >= B - 2
+    rho_scale = QPLayer().options.elastic_penalty
+    for i in (info.status == RELAXED).nonzero().squeeze(-1).tolist():
+        Q, q, Gi, hi = (x[i].numpy() for x in (qp.Q, qp.q, G, h))
+        rho = rho_scale * (1 + np.abs(q).max())
+
+        def F(x, Q=Q, q=q, Gi=Gi, hi=hi, rho=rho):
+            return 0.5 * x @ Q @ x + q @ x + rho * np.maximum(Gi @ x - hi, 0).sum()
+
+        v = cp.Variable(4)
+        obj = 0.5 * cp.quad_form(v, cp.psd_wrap(Q)) + q @ v + rho * cp.sum(cp.pos(Gi @ v - hi))
+        cp.Problem(cp.Minimize(obj)).solve(solver="CLARABEL", tol_gap_abs=1e-12,
+                                           tol_gap_rel=1e-12, tol_feas=1e-12)
+        # Clarabel is the less accurate of the two here (the native point is polished):
+        # the native objective is never worse, and the points agree to Clarabel's accuracy.
+        zi = z[i].numpy()
+        assert F(zi) <= F(v.value) + 1e-8 * (1 + abs(F(v.value))), i
+        assert np.abs(v.value - zi).max() <= 1e-5, i

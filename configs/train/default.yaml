@@ -1,7 +1,7 @@
 # PPO on the batched simulator. About 6 minutes on a 2-core laptop CPU.
 total_steps: 400000
-num_envs: 64
-num_steps: 128           # steps per env per rollout
+num_envs: 256
+num_steps: 32            # steps per env per rollout
 update_epochs: 5
 num_minibatches: 8
 learning_rate: 3.0e-4
@@ -15,4 +15,6 @@ norm_obs: true
 norm_reward: true
 hidden: [128, 128]
 init_log_std: -0.5
+eval_every: 10            # iterations between validation runs (choose best.pt)
+val_instances: 32         # held-out validation maps (not the test set)
 checkpoint_every: 10     # iterations between periodic checkpoints

@@ -15,4 +15,6 @@ norm_obs: true
 norm_reward: true
 hidden: [32, 32]
 init_log_std: -0.5
+eval_every: 2            # iterations between validation runs (choose best.pt)
+val_instances: 4         # held-out validation maps (not the test set)
 checkpoint_every: 2

@@ -1,0 +1,100 @@
+"""End to end: examples/dqct.py trains, checkpoints, resumes, evaluates and renders.
+
+A smoke configuration (a few PPO iterations) — it checks the pipeline and its outputs,
+not a success threshold.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+
+ROOT = Path(__file__).resolve().parent.parent
+SMOKE = ["train=smoke", "scenario.pool_size=4", "eval.instances=6", "threads=1"]
+
+
+def dqct(*args: str, cwd: Path) -> subprocess.CompletedProcess:
+    return subprocess.run(
+        [sys.executable, str(ROOT / "examples" / "dqct.py"), *args],
+        cwd=cwd, capture_output=True, text=True, timeout=600,
+    )
+
+
+@pytest.fixture(scope="module")
+def run_dir(tmp_path_factory) -> Path:
+    tmp = tmp_path_factory.mktemp("smoke")
+    out = tmp / "run"
+    res = dqct("+scenario=left", *SMOKE, f"hydra.run.dir={out}", cwd=tmp)
+    assert res.returncode == 0, res.stderr[-3000:]
+    return out
+
+
+def test_run_folder_is_complete(run_dir: Path):
+    for name in ("config.yaml", "metrics.csv", "eval.json", "learning_curve.png",
+                 "episode.gif", "checkpoints/last.pt", "checkpoints/best.pt"):
+        assert (run_dir / name).is_file(), name
+    assert any((run_dir / "tensorboard").iterdir())
+    rows = list(csv.DictReader((run_dir / "metrics.csv").open()))
+    assert len(rows) >= 2 and float(rows[-1]["steps"]) >= 1024
+    summary = json.loads((run_dir / "eval.json").read_text())
+    for key in ("success_rate", "collision_rate", "timeout_rate", "planning_time_per_decision_s",
+                "planning_time_per_episode_s", "execution_time_s", "path_length_m"):
+        assert key in summary
+    assert summary["instances"] == 6
+    assert 0.0 <= summary["success_rate"] <= 1.0
+    blob = torch.load(run_dir / "checkpoints" / "last.pt", weights_only=True)
+    assert blob["ppo"]["global_step"] >= 1024
+
+
+def test_resume_continues_and_eval_mode(run_dir: Path, tmp_path: Path):
+    before = len(list(csv.DictReader((run_dir / "metrics.csv").open())))
+    res = dqct("+scenario=left", *SMOKE, f"resume={run_dir}", "train.total_steps=1536",
+               "eval.enabled=false", f"hydra.run.dir={tmp_path / 'unused'}", cwd=tmp_path)
+    assert res.returncode == 0, res.stderr[-3000:]
+    rows = list(csv.DictReader((run_dir / "metrics.csv").open()))
+    assert len(rows) > before
+    assert float(rows[-1]["steps"]) >= 1536
+    blob = torch.load(run_dir / "checkpoints" / "last.pt", weights_only=True)
+    assert blob["ppo"]["global_step"] >= 1536
+
+    out = tmp_path / "eval"
+    res = dqct("+scenario=left", *SMOKE, "mode=eval", "eval.gif=false",
+               f"checkpoint={run_dir / 'checkpoints' / 'best.pt'}", f"hydra.run.dir={out}",
+               cwd=tmp_path)
+    assert res.returncode == 0, res.stderr[-3000:]
+    assert json.loads((out / "eval.json").read_text())["instances"] == 6
+
+
+def test_missing_or_unknown_scenario_fails_listing_choices(tmp_path: Path):
+    res = dqct(f"hydra.run.dir={tmp_path / 'x'}", cwd=tmp_path)
+    assert res.returncode != 0
+    assert "left" in res.stderr and "forward" in res.stderr
+    res = dqct("+scenario=diagonal", f"hydra.run.dir={tmp_path / 'y'}", cwd=tmp_path)
+    assert res.returncode != 0
+    assert "left" in res.stderr and "right" in res.stderr
+
+
+def test_corrupt_checkpoint_is_a_clear_error(tmp_path: Path):
+    bad = tmp_path / "bad.pt"
+    bad.write_bytes(b"not a checkpoint")
+    res = dqct("+scenario=left", *SMOKE, "mode=eval", f"checkpoint={bad}",
+               f"hydra.run.dir={tmp_path / 'z'}", cwd=tmp_path)
+    assert res.returncode == 1
+    assert "cannot read checkpoint" in res.stderr
+
+
+def test_bad_config_values_fail_clearly(tmp_path: Path):
+    res = dqct("+scenario=left", *SMOKE, "lower.gradient=sideways",
+               f"hydra.run.dir={tmp_path / 'w'}", cwd=tmp_path)
+    assert res.returncode != 0
+    assert "lower.gradient" in res.stderr
+    res = dqct("+scenario=left", *SMOKE, "+sim.dt=-1", f"hydra.run.dir={tmp_path / 'v'}",
+               cwd=tmp_path)
+    assert res.returncode != 0
+    assert "dt" in res.stderr
