@@ -6,8 +6,8 @@ Q ≻ 0, some rows binding at the optimum) and back-propagates a random linear l
 
 - ``native``: ``QPLayer("native", "implicit")`` (median of ``--repeats``);
 - ``cvxpylayers``: ``QPLayer("cvxpylayers")``, i.e. cvxpylayers' default diffcp path
-  (diffcp's default cone solver, its default LSQR derivative), with diffcp's thread pools
-  set to one job. Slow, so by default it is skipped at N=4096; with ``--full`` batches
+  (diffcp's defaults: SCS for the cone program, LSQR for the derivative), with diffcp's
+  thread pools set to one job. Slow, so by default it is skipped at N=4096; with ``--full`` batches
   larger than ``--subset`` are timed on their first ``--subset`` instances and the
   per-instance time extrapolated (the table says so);
 - ``cvxpylayers+MOREAU``: ``QPLayer("cvxpylayers", solver="MOREAU")``;

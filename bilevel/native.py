@@ -160,6 +160,11 @@ def interior_point(
         nu = torch.zeros_like(b)
     done = torch.zeros(B, dtype=torch.bool, device=h.device)
     iters = torch.zeros(B, dtype=torch.long, device=h.device)
+    # The batch runs until its slowest instance converges (often 2-3x the mean count), so
+    # once most are done the finished ones are written out and the rest continue alone.
+    out = _IPMResult(z.clone(), s.clone(), lam.clone(), None if nu is None else nu.clone(),
+                     iters.clone(), done.clone())
+    work = torch.arange(B, device=h.device)
     # max_iter steps, with a convergence test before each and one after the last.
     for it in range(max_iter + 1):
         r_d = _mv(Q, z) + q + _mtv(G, lam)
@@ -180,6 +185,18 @@ def interior_point(
         done = done | ok
         if it == max_iter or bool(done.all()):
             break
+        pending = ~done
+        n_pending = int(pending.sum())
+        if work.numel() >= 64 and n_pending <= work.numel() // 2:
+            _write_back(out, work, z, s, lam, nu, iters, done)
+            keep = pending.nonzero().squeeze(-1)
+            work = work[keep]
+            Q, q, G, h = Q[keep], q[keep], G[keep], h[keep]
+            z, s, lam, iters, done = z[keep], s[keep], lam[keep], iters[keep], done[keep]
+            scale_d, scale_p = scale_d[keep], scale_p[keep]
+            r_d, r_in, mu = r_d[keep], r_in[keep], mu[keep]
+            if A is not None:
+                A, b, nu, r_eq = A[keep], b[keep], nu[keep], r_eq[keep]
         iters = iters + (~done).long()
         w = lam / s
         newton = _Newton(Q + G.transpose(-1, -2) @ (w.unsqueeze(-1) * G), A)
@@ -206,7 +223,19 @@ def interior_point(
             nu = nu + a * torch.nan_to_num(dnu)
         s = s.clamp_min(1e-300)
         lam = lam.clamp_min(1e-300)
-    return _IPMResult(z, s, lam, nu, iters, done)
+    _write_back(out, work, z, s, lam, nu, iters, done)
+    return out
+
+
+def _write_back(
+    out: _IPMResult, work: Tensor, z: Tensor, s: Tensor, lam: Tensor, nu: Tensor | None,
+    iters: Tensor, done: Tensor,
+) -> None:
+    """Store the working subset's iterates into the full-batch result."""
+    out.z[work], out.s[work], out.lam[work] = z, s, lam
+    out.iterations[work], out.converged[work] = iters, done
+    if nu is not None:
+        out.nu[work] = nu
 
 
 @dataclass

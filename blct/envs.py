@@ -255,7 +255,7 @@ class DQCTEnv(gym.Env):
         self.observation_space = spaces.Box(low, high, dtype=np.float32)
         self._scale = self.sim.action_scale
         self._context: dict[str, Tensor] | None = None
-        self._terminal: tuple[Tensor, int] | None = None
+        self._terminal: tuple[Tensor, int, str, int] | None = None
         self._trail: list[np.ndarray] = []
 
     @property
@@ -314,10 +314,13 @@ class DQCTEnv(gym.Env):
         }
         if terminated or truncated:
             final = self.sim.final_state[0].clone()
-            self._terminal = (final, int(self.sim.final_index[0]))
+            metrics = {k: float(v[0]) for k, v in sim_info["episode_metrics"].items()}
+            outcome = next((k for k in ("success", "collision", "timeout") if metrics[k] > 0),
+                           "")
+            self._terminal = (final, int(self.sim.final_index[0]), outcome,
+                              int(metrics["length"]))
             self._trail.append(self._xy(final))
             out = self._obs(sim_info["final_obs"][0])
-            metrics = {k: float(v[0]) for k, v in sim_info["episode_metrics"].items()}
             info["episode_metrics"] = metrics
             info["is_success"] = bool(metrics["success"] > 0)
         else:
@@ -331,7 +334,10 @@ class DQCTEnv(gym.Env):
         """The current (or, after the episode ended, terminal) frame, whatever render_mode."""
         kwargs: dict[str, Any] = {}
         if self._terminal is not None:
-            kwargs = {"state": self._terminal[0], "instance": self._terminal[1]}
+            state, instance, outcome, length = self._terminal
+            t = length * self.sim.params.dt
+            kwargs = {"state": state, "instance": instance,
+                      "title": f"instance {instance}   t = {t:.1f} s   {outcome}"}
         return render_frame(
             self.sim, 0, np.stack(self._trail) if trail and self._trail else None, rays,
             size or self.render_size, **kwargs,

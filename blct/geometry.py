@@ -33,6 +33,7 @@ __all__ = [
     "boxes_overlap",
     "point_box_distance",
     "box_box_distance",
+    "box_box_signed_distance",
     "ray_box_intersection",
     "cast_rays",
 ]
@@ -255,6 +256,35 @@ def box_box_distance(a: Tensor, b: Tensor) -> tuple[Tensor, Tensor, Tensor, Tens
     wb = torch.where(pen2, pen_wb, sep_wb)
     normal = torch.where(pen2, pen_n, sep_n)
     return dist, wa, wb, normal
+
+
+def _point_box_signed_distance(points: Tensor, boxes: Tensor) -> Tensor:
+    """``dist`` of :func:`point_box_distance` alone, by the same operations (equal values)."""
+    qx, qy = _to_local(points[..., 0], points[..., 1], boxes)
+    hx, hy = boxes[..., 3], boxes[..., 4]
+    qx, qy, hx, hy = torch.broadcast_tensors(qx, qy, hx, hy)
+    rx, ry = qx - _clamp_sym(qx, hx), qy - _clamp_sym(qy, hy)
+    outside = (rx != 0) | (ry != 0)
+    rxs = torch.where(outside, rx, torch.ones_like(rx))
+    rys = torch.where(outside, ry, torch.zeros_like(ry))
+    in_d = torch.maximum(qx.abs() - hx, qy.abs() - hy)
+    return torch.where(outside, torch.hypot(rxs, rys), in_d)
+
+
+def box_box_signed_distance(a: Tensor, b: Tensor) -> Tensor:
+    """The signed distance of :func:`box_box_distance` without witnesses or normal.
+
+    Same values (same operations: the minimum of the 8 vertex-edge distances when
+    separated, minus the SAT penetration depth when overlapping), at about half the cost;
+    for callers that only rank or threshold distances.
+    """
+    a, b = torch.broadcast_tensors(a, b)
+    d_ab = _point_box_signed_distance(box_corners(a), b[..., None, :])
+    d_ba = _point_box_signed_distance(box_corners(b), a[..., None, :])
+    sep_d = torch.cat((d_ab, d_ba), -1).amin(-1)
+    overlap, _, _ = _sat(a, b)
+    depth = overlap.amin(-1)
+    return torch.where(depth > 0, -depth, sep_d)
 
 
 # --------------------------------------------------------------------------- rays

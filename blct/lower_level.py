@@ -30,7 +30,7 @@ from torch import Tensor
 from bilevel import QP
 
 from .config import LowerParams, SimParams
-from .geometry import box_box_distance, box_corners, point_box_distance
+from .geometry import box_box_signed_distance, box_corners, point_box_distance
 from .kinematics import SIGNS, robot_velocity_matrix, team_boxes, unit
 
 FAR = 1.0e6
@@ -83,7 +83,7 @@ def collision_rows(
     K = min(low.walls_per_body, walls.shape[1])
     N = state.shape[0]
     bodies = team_boxes(state, team)  # (N, 3, 5)
-    d_bw, *_ = box_box_distance(bodies[:, :, None, :], walls[:, None, :, :])  # (N, 3, W)
+    d_bw = box_box_signed_distance(bodies[:, :, None, :], walls[:, None, :, :])  # (N, 3, W)
     d_bw = torch.where(wall_mask[:, None, :], d_bw, torch.full_like(d_bw, FAR))
     d_near, idx = torch.topk(d_bw, K, dim=-1, largest=False)  # (N, 3, K)
     valid = d_near < FAR / 2

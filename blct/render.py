@@ -244,12 +244,16 @@ def write_episode_gif(
                 obs, _, term, trunc, context, info = sim.step(action)
                 steps += 1
                 if bool(term[env_index] | trunc[env_index]):
-                    st = captured["state"]
+                    st, k = captured["state"], captured["instance"]
+                    metrics = {key: float(v[env_index])
+                               for key, v in info["episode_metrics"].items()}
+                    outcome = next((key for key in ("success", "collision", "timeout")
+                                    if metrics[key] > 0), "")
+                    title = (f"instance {k}   t = {metrics['execution_time']:.1f} s   "
+                             f"{outcome}")
                     trail.append(st[:2].cpu().double().numpy())
                     frames.append(render_frame(sim, env_index, np.stack(trail), rays, size,
-                                               state=st, instance=captured["instance"]))
-                    metrics = {k: float(v[env_index])
-                               for k, v in info["episode_metrics"].items()}
+                                               state=st, instance=k, title=title))
                     break
                 trail.append(sim.state[env_index, :2].cpu().double().numpy())
                 frames.append(render_frame(sim, env_index, np.stack(trail), rays, size))

@@ -13,6 +13,7 @@ and the "velocity box only" clip of the plain-RL baseline.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from typing import Any
 
@@ -63,7 +64,7 @@ class DQCTSim:
         self.params = params or SimParams()
         self.device = torch.device(device)
         self.dtype = dtype
-        self.pool = pool.to(self.device, dtype)
+        self.pool = _trim_wall_padding(pool.to(self.device, dtype))
         self.num_envs = num_envs
         self.fixed_assignment = fixed_assignment
         self.generator = torch.Generator(device="cpu").manual_seed(seed)
@@ -146,41 +147,49 @@ class DQCTSim:
         d = torch.where(mask[:, None], d, torch.full_like(d, float("inf")))
         return d.flatten(1).amin(-1)
 
-    def observe(self) -> Tensor:
-        """Rotation-invariant observation (N, obs_dim); see :attr:`obs_dim`."""
+    def observe(self, envs: Tensor | None = None) -> Tensor:
+        """Rotation-invariant observation (N, obs_dim); see :attr:`obs_dim`.
+
+        With ``envs`` (indices), only those environments' rows ``(len(envs), obs_dim)``.
+        """
         p = self.params
-        st = self.state
+        st = self.state if envs is None else self.state[envs]
+        index = self.index if envs is None else self.index[envs]
+        last_cmd = self.last_cmd if envs is None else self.last_cmd[envs]
         th = st[:, 2]
         c, s = torch.cos(th), torch.sin(th)
-        goal = self.goal() - st[:, :2]
+        goal = self.pool.goal[index] - st[:, :2]
         goal_local = torch.stack([c * goal[:, 0] + s * goal[:, 1],
                                   -s * goal[:, 0] + c * goal[:, 1]], -1)
-        dist = self.geodesic(st[:, :2], self.index)
+        dist = self.geodesic(st[:, :2], index)
         # Direction of steepest geodesic descent (central differences), payload frame.
         eps = 0.1
         ex = st.new_tensor([eps, 0.0])
         ey = st.new_tensor([0.0, eps])
-        gx = self.geodesic(st[:, :2] + ex, self.index) - self.geodesic(st[:, :2] - ex, self.index)
-        gy = self.geodesic(st[:, :2] + ey, self.index) - self.geodesic(st[:, :2] - ey, self.index)
+        gx = self.geodesic(st[:, :2] + ex, index) - self.geodesic(st[:, :2] - ex, index)
+        gy = self.geodesic(st[:, :2] + ey, index) - self.geodesic(st[:, :2] - ey, index)
         g = -torch.stack([gx, gy], -1)
         g = g / g.norm(dim=-1, keepdim=True).clamp_min(1e-6)
         g_local = torch.stack([c * g[:, 0] + s * g[:, 1], -s * g[:, 0] + c * g[:, 1]], -1)
         rel = st[:, 3:5] - th[:, None]
         heading = torch.cat([torch.cos(rel), torch.sin(rel)], -1)
-        rays = self.ranges() / p.ray_range
+        rays = self._ranges(st, index) / p.ray_range
         return torch.cat([
             goal_local / 5.0, (dist / 5.0)[:, None], torch.stack([c, s], -1), g_local,
-            heading, self.last_cmd / self.action_scale, rays,
+            heading, last_cmd / self.action_scale, rays,
         ], -1)
 
     def ranges(self) -> Tensor:
         """Range readings (N, R) of the rays from the payload and both robots."""
-        bodies = self.bodies()
+        return self._ranges(self.state, self.index)
+
+    def _ranges(self, state: Tensor, index: Tensor) -> Tensor:
+        bodies = team_boxes(state, self.params.team)
         body = self.ray_dirs[:, 0].long()
-        origin = bodies[:, body, :2]  # (N, R, 2)
+        origin = bodies[:, body, :2]  # (B, R, 2)
         angle = bodies[:, body, 2] + self.ray_dirs[:, 1]
         dirs = torch.stack([torch.cos(angle), torch.sin(angle)], -1)
-        walls, mask = self.walls()
+        walls, mask = self.pool.walls[index], self.pool.wall_mask[index]
         return cast_rays(origin, dirs, walls, mask, self.params.ray_range)
 
     # ------------------------------------------------------------------ dynamics
@@ -249,7 +258,8 @@ class DQCTSim:
         done = terminated | truncated
         info: dict[str, Any] = {}
         if bool(done.any()):
-            info["final_obs"] = self.observe()
+            final_obs = self.observe()
+            info["final_obs"] = final_obs
             info["episode_metrics"] = {
                 "success": success.to(self.dtype),
                 "collision": collision.to(self.dtype),
@@ -260,8 +270,13 @@ class DQCTSim:
                 "path_length": self.path_length.clone(),
                 "instance": self.index.to(self.dtype),
             }
-            self._reset_envs(done.nonzero().squeeze(-1))
-        return self.observe(), reward, terminated, truncated, self.context(), info
+            envs = done.nonzero().squeeze(-1)
+            self._reset_envs(envs)
+            obs = final_obs.clone()  # only the reset environments' rows change
+            obs[envs] = self.observe(envs)
+        else:
+            obs = self.observe()
+        return obs, reward, terminated, truncated, self.context(), info
 
     def _check_action(self, action: Tensor) -> Tensor:
         if not isinstance(action, Tensor):
@@ -293,3 +308,14 @@ class DQCTSim:
 
     def robot_positions(self) -> Tensor:
         return robot_positions(self.state, self.params.team.link_length)
+
+
+def _trim_wall_padding(pool: LayoutBatch) -> LayoutBatch:
+    """Drop wall columns that are padding in every instance (they never count: every
+    wall query is masked), so overlap, distance and ray tests skip them."""
+    used = pool.wall_mask.any(0)
+    if bool(used.all()) or not bool(used.any()):
+        return pool
+    keep = int(used.nonzero().max()) + 1  # stack() pads at the end: keep a prefix
+    return dataclasses.replace(pool, walls=pool.walls[:, :keep],
+                               wall_mask=pool.wall_mask[:, :keep])

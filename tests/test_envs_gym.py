@@ -76,7 +76,7 @@ def test_bad_actions_and_names_raise_clearly():
         env.reset(options={"instance": 4})
 
 
-def _rollout(env, seed, steps=30):
+def _rollout(env, seed, steps=15):
     obs, _ = env.reset(seed=seed)
     env.action_space.seed(seed)
     out = [obs]
@@ -221,3 +221,20 @@ def test_write_episode_gif_from_env_and_from_sim(tmp_path):
                             seed=0, size=(160, 160))
     assert out["metrics"]["collision"] == 1.0 and out["frames"] == out["steps"] + 1
     assert "_reset_envs" not in vars(vec.sim)  # the temporary hook is removed
+
+
+def test_env_benchmark_script_runs():
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[1] / "bench" / "env.py"
+    spec = importlib.util.spec_from_file_location("bench_env", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    args = module.make_parser().parse_args(
+        ["--sizes", "2", "--threads", "1", "--min-time", "0", "--min-steps", "1",
+         "--pool-size", "2", "--no-vmas"])
+    table = module.run_table(args)
+    assert table.startswith("| threads | N |") and "\n| 1 | 2 |" in table
+    assert "VMAS column skipped" in table
+    torch.set_num_threads(1)

@@ -8,6 +8,7 @@ import torch
 
 from blct.geometry import (
     box_box_distance,
+    box_box_signed_distance,
     box_corners,
     boxes_overlap,
     cast_rays,
@@ -180,6 +181,23 @@ def test_box_box_degenerate_no_nan():
     assert dist[5].item() == pytest.approx(1.0)
     assert dist[0].item() == pytest.approx(-1.0)  # depth of identical boxes: min extent
     np.testing.assert_allclose(n[5].detach().numpy(), [-1.0, 0.0], atol=1e-12)
+
+
+def test_box_box_signed_distance_equals_box_box_distance(pairs):
+    """The distance-only fast path gives bit-identical values, float64 and float32,
+    degenerate configurations and broadcasting included."""
+    for dtype in (torch.float64, torch.float32):
+        a = torch.as_tensor(pairs["a"], dtype=dtype)
+        b = torch.as_tensor(pairs["b"], dtype=dtype).clone()  # the fixture is shared
+        b[:50] = a[:50]  # identical boxes
+        assert torch.equal(box_box_signed_distance(a, b), box_box_distance(a, b)[0])
+        a2, b2 = a[:40, None], b[None, :30]
+        assert torch.equal(box_box_signed_distance(a2, b2), box_box_distance(a2, b2)[0])
+    base = t64(np.array([[0.0, 0.0, 0.0, 1.0, 0.5]] * 3))
+    touching = t64(np.array([[2.0, 0.0, 0.0, 1.0, 0.5], [2.0, 1.0, 0.0, 1.0, 0.5],
+                             [0.0, 0.0, np.pi / 2, 1.0, 0.5]]))
+    assert torch.equal(box_box_signed_distance(base, touching),
+                       box_box_distance(base, touching)[0])
 
 
 # --------------------------------------------------------------------------- point-box

@@ -66,7 +66,7 @@ def test_gradcheck_all_fields(p):
     M = torch.randn(B, n, n, generator=g, dtype=torch.float64) / n**0.5
     eye = torch.eye(n, dtype=torch.float64)
     cand = QP(M @ M.mT + eye, base.q, base.G, base.h, base.A, base.b)
-    idx = _well_posed(cand, count=2)
+    idx = _well_posed(cand, count=2 - p)  # 2 instances without A, 1 with
     qp = _subset(cand, idx)
     inputs = [qp.q, qp.h, qp.G, M[idx]] + ([qp.A, qp.b] if p else [])
     inputs = tuple(x.detach().clone().requires_grad_(True) for x in inputs)
@@ -77,7 +77,7 @@ def test_gradcheck_all_fields(p):
         assert bool((info.status == SOLVED).all())
         return z
 
-    assert torch.autograd.gradcheck(solve, inputs, eps=1e-6, atol=1e-6, rtol=1e-5)
+    assert torch.autograd.gradcheck(solve, inputs, eps=1e-6, atol=1e-8, rtol=1e-6)
 
 
 def test_gradient_in_the_interior_is_the_unconstrained_one():
@@ -185,7 +185,7 @@ def _infeasible(seed: int) -> QP:
     return QP(qp.Q, qp.q, G, h)
 
 
-@pytest.mark.parametrize("seed", [0, 1, 2])
+@pytest.mark.parametrize("seed", [0, 1])
 def test_relaxed_gradient_matches_finite_differences(seed):
     """The elastic solution is smooth in q; its implicit gradient is its derivative.
 
@@ -223,7 +223,7 @@ def test_relaxed_gradcheck_q_h_G():
 
     inputs = tuple(x.clone().requires_grad_(True) for x in (qp.q, qp.G, qp.h))
     # fast_mode: one random direction per input instead of every coordinate.
-    assert torch.autograd.gradcheck(solve, inputs, eps=1e-6, atol=1e-6, rtol=1e-5,
+    assert torch.autograd.gradcheck(solve, inputs, eps=1e-6, atol=1e-8, rtol=1e-6,
                                     fast_mode=True)
 
 

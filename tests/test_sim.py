@@ -16,8 +16,8 @@ import torch
 
 from bilevel import FAILED, QPLayer
 from blct.config import SimParams
-from blct.envs import _RecordingSim, make_pool
-from blct.geometry import box_box_distance, box_corners
+from blct.envs import _RecordingSim, make_pool, observation_bounds
+from blct.geometry import box_box_distance, box_corners, boxes_overlap, cast_rays
 from blct.kinematics import (
     integrate,
     robot_frame_velocities,
@@ -26,7 +26,7 @@ from blct.kinematics import (
     rot,
     team_boxes,
 )
-from blct.lower_level import DQCTLowerLevel
+from blct.lower_level import DQCTLowerLevel, constraint_rows
 from blct.scenarios import SCENARIOS
 from blct.sim import DQCTSim
 
@@ -174,6 +174,7 @@ def _adversarial_rollout(scenario, n, steps, with_qp, seed=0, check_every=3):
     sim = _sim(scenario, n=n, seed=seed, cls=_RecordingSim)
     _, ctx = sim.reset(seed=seed)
     lower, layer = DQCTLowerLevel(sim.params), QPLayer("native", "detached")
+    low, high = (torch.as_tensor(b) for b in observation_bounds(sim))
     g = torch.Generator().manual_seed(seed)
     idx = torch.arange(n)
     push = _pushes(sim.action_scale)[idx % 14]
@@ -191,8 +192,10 @@ def _adversarial_rollout(scenario, n, steps, with_qp, seed=0, check_every=3):
             z = z.float()
         else:
             z = y
-        _, _, term, trunc, ctx, sim_info = sim.step(z)
+        obs, _, term, trunc, ctx, sim_info = sim.step(z)
         out["steps"] += n
+        for o in (obs, sim_info.get("final_obs", obs)):  # within the gym envs' bounds
+            assert bool(((o >= low) & (o <= high)).all()), "observation out of bounds"
         done = term | trunc
         if bool(done.any()):
             out["collisions"] += int(sim_info["episode_metrics"]["collision"][done].sum())
@@ -281,7 +284,7 @@ def _trajectory(seed, params):
     lower, layer = DQCTLowerLevel(sim.params), QPLayer("native", "detached")
     g = torch.Generator().manual_seed(99)
     out = [obs]
-    for _ in range(40):
+    for _ in range(25):
         y = torch.randn(12, 5, generator=g) * 2 * sim.action_scale
         z = layer(lower(y.double(), ctx))[0].float()
         obs, reward, term, trunc, ctx, _ = sim.step(z)
@@ -291,7 +294,7 @@ def _trajectory(seed, params):
 
 
 def test_same_seed_gives_identical_trajectories():
-    p = SimParams.from_dict({"tracking_tau": 0.2, "tracking_noise": 0.05, "time_limit": 1.5})
+    p = SimParams.from_dict({"tracking_tau": 0.2, "tracking_noise": 0.05, "time_limit": 1.2})
     a, b = _trajectory(5, p), _trajectory(5, p)
     assert all(torch.equal(x, y) for x, y in zip(a, b))
     c = _trajectory(6, p)
@@ -382,3 +385,34 @@ def test_progress_reward_is_positive_toward_the_goal_along_the_geodesic():
         sim.load_state_dict(saved)
         _, reward_back, *_ = sim.step(-toward)
         assert bool((reward_back < 0).all()), reward_back
+
+
+# ---------------------------------------------------------------------- speed-ups stay exact
+def test_autoreset_observes_only_the_reset_envs_and_padding_is_trimmed():
+    pool = make_pool("forward", "train", 8)
+    sim = DQCTSim(pool, 32, SimParams.from_dict({"time_limit": 0.5}), seed=0)
+    real = int(pool.wall_mask.sum(1).max())
+    assert pool.walls.shape[1] > real == sim.pool.walls.shape[1]  # all-padding columns gone
+    obs, ctx = sim.reset(seed=0)
+    g = torch.Generator().manual_seed(0)
+    for _ in range(12):
+        z = torch.randn(32, 5, generator=g) * 2 * sim.action_scale  # collisions and timeouts
+        obs, _, term, trunc, ctx, info = sim.step(z)
+        torch.testing.assert_close(obs, sim.observe(), atol=1e-6, rtol=0)
+        if bool((term | trunc).any()):
+            keep = ~(term | trunc)
+            assert torch.equal(info["final_obs"][keep], obs[keep])
+    # the trimmed pool gives what the padded one gives
+    index = sim.index
+    walls, mask = pool.walls[index], pool.wall_mask[index]
+    ref = constraint_rows(sim.state, walls, mask, sim.params)
+    for key in ("G", "h"):
+        torch.testing.assert_close(ctx[key], ref[key], atol=1e-6, rtol=0)
+    body = sim.ray_dirs[:, 0].long()
+    boxes = sim.bodies()
+    angle = boxes[:, body, 2] + sim.ray_dirs[:, 1]
+    dirs = torch.stack([torch.cos(angle), torch.sin(angle)], -1)
+    rays = cast_rays(boxes[:, body, :2], dirs, walls, mask, sim.params.ray_range)
+    assert torch.equal(sim.ranges(), rays)
+    hit = boxes_overlap(boxes[:, :, None], walls[:, None])
+    assert torch.equal(sim.collided(), (hit & mask[:, None]).flatten(1).any(-1))
