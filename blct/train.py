@@ -146,8 +146,8 @@ def train(cfg: dict[str, Any], run_dir: Path) -> PPO:
     validation = validation_set(cfg)
     every = int(cfg["train"]["eval_every"])
     metrics_path = run_dir / "metrics.csv"
+    history = read_metrics(metrics_path) if cfg.get("resume") else []
     writer = _tensorboard(run_dir)
-    fields: list[str] | None = None
     bar = tqdm(total=total, initial=min(ppo.global_step, total), unit="step",
                desc=f"train {cfg['scenario']['name']}", dynamic_ncols=True)
     smoothed = float("nan")
@@ -173,14 +173,8 @@ def train(cfg: dict[str, Any], run_dir: Path) -> PPO:
                 best = key
                 save_checkpoint(ckpt_dir / "best.pt", ppo, cfg, {"best_key": list(best)})
         row = {k: v for k, v in stats.items() if isinstance(v, (int, float))}
-        if fields is None:
-            fields = sorted(set(row) | {"val/success_rate", "val/execution_time_s"})
-            new = not metrics_path.exists()
-            with metrics_path.open("a", newline="") as f:
-                if new:
-                    csv.DictWriter(f, fields).writeheader()
-        with metrics_path.open("a", newline="") as f:
-            csv.DictWriter(f, fields, extrasaction="ignore").writerow(row)
+        history.append(row)
+        write_metrics(metrics_path, history)
         if writer is not None:
             for k, v in row.items():
                 writer.add_scalar(k, v, ppo.global_step)
@@ -195,6 +189,25 @@ def train(cfg: dict[str, Any], run_dir: Path) -> PPO:
         writer.close()
     plot_learning_curve(metrics_path, run_dir / "learning_curve.png")
     return ppo
+
+
+def read_metrics(path: Path) -> list[dict[str, float]]:
+    if not path.exists():
+        return []
+    with path.open() as f:
+        return [{k: float(v) for k, v in r.items() if v not in ("", None)}
+                for r in csv.DictReader(f)]
+
+
+def write_metrics(path: Path, history: list[dict[str, float]]) -> None:
+    """Rewrite the CSV (columns appear as metrics first occur, e.g. the first episode)."""
+    fields = sorted({k for row in history for k in row})
+    tmp = path.with_suffix(".tmp")
+    with tmp.open("w", newline="") as f:
+        w = csv.DictWriter(f, fields)
+        w.writeheader()
+        w.writerows(history)
+    tmp.replace(path)
 
 
 def validation_set(cfg: dict[str, Any]) -> list[scenarios.Layout]:
@@ -212,20 +225,28 @@ def _tensorboard(run_dir: Path):
 
 
 def plot_learning_curve(metrics_csv: Path, out: Path) -> None:
+    """Training success (smoothed) with validation success, and the episode return."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    with metrics_csv.open() as f:
-        rows = list(csv.DictReader(f))
-    steps = [float(r["steps"]) for r in rows]
+    rows = read_metrics(metrics_csv)
+
+    def series(key: str) -> tuple[list[float], list[float]]:
+        pts = [(r["steps"] / 1e3, r[key]) for r in rows if not math.isnan(r.get(key, math.nan))]
+        return [p[0] for p in pts], [p[1] for p in pts]
+
     fig, axes = plt.subplots(1, 2, figsize=(9, 3.2))
-    for ax, key, label in ((axes[0], "episode/success_smoothed", "training success rate"),
-                           (axes[1], "episode/return", "episode return")):
-        ax.plot(steps, [float(r.get(key) or "nan") for r in rows])
-        ax.set_xlabel("environment steps")
-        ax.set_ylabel(label)
+    axes[0].plot(*series("episode/success_smoothed"), label="training (smoothed)")
+    axes[0].plot(*series("val/success_rate"), "o-", label="validation maps")
+    axes[0].set_ylabel("success rate")
+    axes[0].set_ylim(-0.02, 1.02)
+    axes[0].legend(fontsize=8)
+    axes[1].plot(*series("episode/return"))
+    axes[1].set_ylabel("episode return")
+    for ax in axes:
+        ax.set_xlabel("environment steps (thousands)")
         ax.grid(alpha=0.3)
     fig.tight_layout()
     fig.savefig(out, dpi=110)
