@@ -517,8 +517,11 @@ def _polish(
     acc1 = feas1 & dual1
     active2 = (active & (lam1 >= 0)) | (~active & ~violated & (slack1 > 10 * tol * scale[:, None]))
     active2 = torch.where(acc1[:, None], active, active2)
-    zp2, nu2, lam2, _, feas2, dual2, _ = attempt(active2)
-    acc2 = ~acc1 & feas2 & dual2
+    if bool(acc1.all()):  # the usual case: the interior point's guess was right everywhere
+        zp2, nu2, lam2, acc2 = zp1, nu1, lam1, torch.zeros_like(acc1)
+    else:
+        zp2, nu2, lam2, _, feas2, dual2, _ = attempt(active2)
+        acc2 = ~acc1 & feas2 & dual2
 
     def f(x: Tensor) -> Tensor:
         return 0.5 * (x * _mv(Q, x)).sum(-1) + (q_eff * x).sum(-1)
