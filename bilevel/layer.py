@@ -13,7 +13,7 @@ import torch
 from torch import Tensor, nn
 
 from . import native
-from .info import FAILED, QPInfo
+from .info import QPInfo
 from .qp import QP
 
 Backend = Literal["native", "cvxpylayers"]
@@ -110,8 +110,3 @@ class QPLayer(nn.Module):
         holder: list[QPInfo] = []
         z = _NativeQPFunction.apply(self.options, holder, qp.Q, qp.q, qp.G, qp.h, qp.A, qp.b)
         return z, holder[0]
-
-
-def failed_mask(info: QPInfo) -> Tensor:
-    """Instances whose returned point must not be trusted."""
-    return info.status == FAILED

@@ -63,14 +63,21 @@ class CvxpyLayersQP:
         try:
             (z,) = layer(*params)
         except Exception:  # noqa: BLE001 - any solver failure: retry one by one
-            rows = []
+            rows, first_error = [], None
             for i in range(B):
                 try:
                     (zi,) = layer(*(x[i] for x in params))
-                except Exception:  # noqa: BLE001
+                except Exception as exc:  # noqa: BLE001
+                    first_error = first_error or exc
                     zi = qp.q.new_zeros(qp.n)
                     status[i] = FAILED
                 rows.append(zi)
+            if bool((status == FAILED).all()):
+                # Every instance failing alone is a misconfiguration (e.g. bad
+                # solver_args), not bad instances: say so instead of returning zeros.
+                raise RuntimeError(
+                    f"cvxpylayers failed on every instance of the batch: {first_error}"
+                ) from first_error
             z = torch.stack(rows)
         z = z.to(qp.dtype)
         with torch.no_grad():

@@ -196,3 +196,16 @@ def test_cvxpylayers_flags_the_infeasible_instance_failed():
     # The good instances agree with the native backend (to the default solver's ≈1e-4).
     zn, _ = QPLayer("native")(qp)
     assert torch.allclose(z[[0, 2]], zn[[0, 2]], atol=1e-3, rtol=0)
+
+
+def test_cvxpylayers_misconfiguration_is_an_error_not_a_batch_of_failures():
+    """A bad solver option fails every instance: that must raise, not return zeros."""
+    import torch
+
+    from bilevel import QP, QPLayer
+
+    qp = QP.least_squares(torch.eye(2, dtype=torch.float64), torch.ones(3, 2, dtype=torch.float64),
+                          torch.eye(2, dtype=torch.float64), torch.ones(2, dtype=torch.float64))
+    layer = QPLayer("cvxpylayers", solver_args={"no_such_option_xyz": 1})
+    with pytest.raises(RuntimeError, match="every instance"):
+        layer(qp)
