@@ -39,6 +39,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, replace
 
+import numpy as np
 import torch
 from torch import Tensor
 
@@ -56,6 +57,13 @@ class NativeOptions:
     polish: bool = True
     regularization: float | None = None  # δ of the KKT regularisation (relative)
     refine_steps: int = 3
+    kernel: str = "auto"  # interior point: "auto" (compiled on CPU when possible) | "torch"
+
+    def __post_init__(self) -> None:
+        if self.kernel not in ("auto", "torch", "numba"):
+            raise ValueError(f"NativeOptions.kernel must be auto|torch|numba, not {self.kernel!r}")
+        if self.max_iter < 1:
+            raise ValueError(f"NativeOptions.max_iter must be ≥ 1, got {self.max_iter}")
 
     def resolved_tol(self, dtype: torch.dtype) -> float:
         if self.tol is not None:
@@ -238,6 +246,29 @@ def _write_back(
         out.nu[work] = nu
 
 
+def run_interior_point(
+    Q: Tensor, q: Tensor, G: Tensor, h: Tensor, A: Tensor | None, b: Tensor | None,
+    tol: float, max_iter: int, kernel: str = "auto",
+) -> _IPMResult:
+    """The interior point on the compiled CPU kernel where it applies, else in torch."""
+    from . import kernels
+
+    usable = A is None and G.device.type == "cpu" and kernels.AVAILABLE
+    if kernel == "numba" and not usable:
+        raise ValueError("kernel='numba' needs numba, CPU tensors and no equality rows")
+    if kernel == "torch" or not usable:
+        return interior_point(Q, q, G, h, A, b, tol, max_iter)
+    B, m, n = G.shape
+    arrays = [x.detach().to(torch.float64).numpy() for x in (Q, q, G, h)]
+    z, s = np.empty((B, n)), np.empty((B, m))
+    lam = np.empty((B, m))
+    iters = np.empty(B, dtype=np.int64)
+    conv = np.empty(B, dtype=np.bool_)
+    kernels.interior_point_batch(*arrays, tol, max_iter, z, s, lam, iters, conv)
+    t = lambda x: torch.from_numpy(x).to(G.dtype)  # noqa: E731
+    return _IPMResult(t(z), t(s), t(lam), None, torch.from_numpy(iters), torch.from_numpy(conv))
+
+
 @dataclass
 class KKTFactor:
     """The binding-set KKT system at a solution, factorised for the backward pass."""
@@ -306,16 +337,38 @@ def _binding_solve(
 
 @dataclass
 class NativeSolution:
+    """A solved batch; the binding-set KKT factorisation is built on first use.
+
+    Rollouts (no gradient) never pay for it; the backward pass builds it once.
+    """
+
     z: Tensor
     info: QPInfo
-    factor: KKTFactor
-    mu: Tensor  # compact multipliers of the binding rows (B, k)
+    qp: QP  # the expanded float64 problem that was solved
+    binding: Tensor  # (B, m) final binding rows
     nu: Tensor | None
     violated: Tensor  # (B, m) rows carried at fixed multiplier rho (elastic)
     rho: Tensor  # (B,)
+    delta: float
+    _factor: KKTFactor | None = None
+
+    @property
+    def factor(self) -> KKTFactor:
+        if self._factor is None:
+            self._factor = binding_kkt(self.qp.Q, self.qp.G, self.qp.A, self.binding,
+                                       self.delta)
+        return self._factor
+
+    @property
+    def mu(self) -> Tensor:
+        """Multipliers of the binding rows in the factor's compact order (B, k)."""
+        lam = self.info.duals.to(self.qp.dtype)
+        lam = torch.where(self.violated, torch.zeros_like(lam), lam)
+        f = self.factor
+        return torch.gather(lam, 1, f.idx) * f.mask
 
     def to(self, dtype: torch.dtype) -> NativeSolution:
-        """The solution in another dtype (the factorisation stays in float64)."""
+        """The solution in another dtype (the problem and factorisation stay float64)."""
         info = self.info
         cast = {f: getattr(info, f).to(dtype) for f in (
             "primal_residual", "dual_residual", "duals")}
@@ -372,7 +425,7 @@ def _solve(qp: QP, opt: NativeOptions) -> NativeSolution:
     uncertain = torch.zeros(B, dtype=torch.bool, device=device)
     rho = torch.zeros(B, dtype=dtype, device=device)
     if m > 0:
-        res = interior_point(Q, q, G, h, A, b, tol, opt.max_iter)
+        res = run_interior_point(Q, q, G, h, A, b, tol, opt.max_iter, opt.kernel)
         z, s, lam, nu_ipm, iters = res.z, res.s, res.lam, res.nu, res.iterations
         active = lam > s
         bad = ~res.converged
@@ -411,7 +464,7 @@ def _solve(qp: QP, opt: NativeOptions) -> NativeSolution:
         iters = torch.zeros(B, dtype=torch.long, device=device)
         active = torch.zeros(B, 0, dtype=torch.bool, device=device)
 
-    z, lam, mu, nu, polished, active, factor = _polish(
+    z, lam, nu, polished, active = _polish(
         Q, q, G, h, A, b, z, lam, nu_ipm, active, violated, rho, status, tol, delta, opt
     )
     if m == 0:
@@ -443,7 +496,7 @@ def _solve(qp: QP, opt: NativeOptions) -> NativeSolution:
         eq_duals=nu,
         polished=polished,
     )
-    return NativeSolution(z, info, factor, mu, nu, violated, rho)
+    return NativeSolution(z, info, qp, active, nu, violated, rho, delta)
 
 
 def _elastic_kkt(
@@ -472,7 +525,7 @@ def _polish(
     Q: Tensor, q: Tensor, G: Tensor, h: Tensor, A: Tensor | None, b: Tensor | None,
     z: Tensor, lam: Tensor, nu: Tensor | None, active: Tensor, violated: Tensor,
     rho: Tensor, status: Tensor, tol: float, delta: float, opt: NativeOptions,
-) -> tuple[Tensor, Tensor, Tensor, Tensor | None, Tensor, Tensor, KKTFactor]:
+) -> tuple[Tensor, Tensor, Tensor | None, Tensor, Tensor]:
     """Solve the binding-set KKT system and keep its point where it is certified.
 
     Round 1 uses the interior point's binding guess; where its point is infeasible or has
@@ -482,8 +535,8 @@ def _polish(
     the point needs) the multipliers are not unique and the minimum-norm ones can be
     negative: round 1's point is then kept if it is no worse than the interior-point
     iterate, with the interior point's λ. Otherwise the interior-point iterate is kept.
-    Returns z, λ (B, m), compact binding multipliers μ, ν, the accepted mask, the final
-    binding set and its factorisation, reused by the backward pass.
+    Returns z, λ (B, m), ν, the accepted mask and the final binding set (whose KKT
+    factorisation the backward pass builds when it needs it).
     """
     B, m, n = G.shape
     fixed = violated.to(G.dtype) * rho[:, None]
@@ -492,36 +545,44 @@ def _polish(
     if m == 0:
         factor = binding_kkt(Q, G, A, active, delta)
         zp, nup, mup = _binding_solve(factor, q_eff, h, b, opt.refine_steps)
-        return zp, lam, mup, nup, usable & torch.isfinite(zp).all(-1), active, factor
+        return zp, lam, nup, usable & torch.isfinite(zp).all(-1), active
     scale = 1.0 + torch.maximum(h.abs().amax(-1), q.abs().amax(-1))
     relaxed = violated.any(-1)
     cap = torch.where(relaxed, rho, torch.full_like(rho, float("inf")))[:, None]
 
-    def attempt(binding: Tensor):
-        factor = binding_kkt(Q, G, A, binding, delta)
-        zp, nup, mup = _binding_solve(factor, q_eff, h, b, opt.refine_steps)
-        slack = _mv(G, zp) - h
-        worst = torch.where(violated, torch.zeros_like(slack), slack).amax(-1)
-        if A is not None:
-            worst = torch.maximum(worst, (_mv(A, zp) - b).abs().amax(-1))
-        feas = (worst <= 10 * tol * scale) & torch.isfinite(zp).all(-1) & usable
+    def attempt(binding: Tensor, idx: Tensor | None = None):
+        """Binding-set solve and its certificate, on the whole batch or a subset."""
+        pick = (lambda x: x) if idx is None else (lambda x: None if x is None else x[idx])
+        Qs, Gs, As, hs, bs, qs = pick(Q), pick(G), pick(A), pick(h), pick(b), pick(q_eff)
+        viol, sc = pick(violated), pick(scale)
+        factor = binding_kkt(Qs, Gs, As, binding, delta)
+        zp, nup, mup = _binding_solve(factor, qs, hs, bs, opt.refine_steps)
+        slack = _mv(Gs, zp) - hs
+        worst = torch.where(viol, torch.zeros_like(slack), slack).amax(-1)
+        if As is not None:
+            worst = torch.maximum(worst, (_mv(As, zp) - bs).abs().amax(-1))
+        feas = (worst <= 10 * tol * sc) & torch.isfinite(zp).all(-1) & pick(usable)
         # Elastic instances: rows carried at the fixed multiplier ρ must stay violated.
-        feas = feas & torch.where(violated, slack > 0, torch.ones_like(violated)).all(-1)
-        lam_full = torch.zeros_like(lam).scatter_add(1, factor.idx, mup * factor.mask)
-        dual = lam_full.amin(-1) >= -10 * tol * scale
+        feas = feas & torch.where(viol, slack > 0, torch.ones_like(viol)).all(-1)
+        lam_full = torch.zeros_like(slack).scatter_add(1, factor.idx, mup * factor.mask)
+        dual = lam_full.amin(-1) >= -10 * tol * sc
         # ... and their binding rows' multipliers may not exceed ρ (else t > 0 pays).
-        dual = dual & (lam_full <= cap * (1 + 1e-9) + 10 * tol * scale[:, None]).all(-1)
-        return zp, nup, lam_full, slack, feas, dual, factor
+        dual = dual & (lam_full <= pick(cap) * (1 + 1e-9) + 10 * tol * sc[:, None]).all(-1)
+        return zp, nup, lam_full, slack, feas, dual
 
-    zp1, nu1, lam1, slack1, feas1, dual1, factor1 = attempt(active)
+    zp1, nu1, lam1, slack1, feas1, dual1 = attempt(active)
     acc1 = feas1 & dual1
     active2 = (active & (lam1 >= 0)) | (~active & ~violated & (slack1 > 10 * tol * scale[:, None]))
     active2 = torch.where(acc1[:, None], active, active2)
-    if bool(acc1.all()):  # the usual case: the interior point's guess was right everywhere
-        zp2, nu2, lam2, acc2 = zp1, nu1, lam1, torch.zeros_like(acc1)
-    else:
-        zp2, nu2, lam2, _, feas2, dual2, _ = attempt(active2)
-        acc2 = ~acc1 & feas2 & dual2
+    zp2, lam2, acc2 = zp1, lam1, torch.zeros_like(acc1)
+    nu2 = nu1
+    if not bool(acc1.all()):  # usually the interior point's guess is right everywhere
+        idx = (~acc1).nonzero().squeeze(-1)
+        zs, nus, lams, _, feas_s, dual_s = attempt(active2[idx], idx)
+        zp2, lam2, acc2 = zp1.index_copy(0, idx, zs), lam1.index_copy(0, idx, lams), (
+            acc2.index_copy(0, idx, feas_s & dual_s))
+        if nu1 is not None:
+            nu2 = nu1.index_copy(0, idx, nus)
 
     def f(x: Tensor) -> Tensor:
         return 0.5 * (x * _mv(Q, x)).sum(-1) + (q_eff * x).sum(-1)
@@ -542,9 +603,7 @@ def _polish(
     if A is not None:
         nu = torch.where(c1, nu1, torch.where(c2, nu2, nu))
     final = torch.where(c2, active2, active)
-    factor = binding_kkt(Q, G, A, final, delta) if bool(acc2.any()) else factor1
-    mu = torch.gather(torch.where(violated, torch.zeros_like(lam), lam), 1, factor.idx)
-    return z, lam, mu * factor.mask, nu, acc1 | acc2 | acc3, final, factor
+    return z, lam, nu, acc1 | acc2 | acc3, final
 
 
 def factor_rows(G: Tensor, factor: KKTFactor) -> Tensor:

@@ -143,3 +143,27 @@ def test_equality_only_and_unconstrained():
     z, info = QPLayer()(QP(Q, q, G, h, A, b))
     assert abs(float(z.sum()) - 3.0) <= 1e-12
     assert bool((info.status == SOLVED).all())
+
+
+def test_compiled_kernel_matches_the_torch_interior_point():
+    """The numba interior point is the same algorithm: identical solutions after polish."""
+    from bilevel import kernels
+
+    if not kernels.AVAILABLE:
+        pytest.skip("numba not importable")
+    qp = random_qp(300, 5, 24, seed=21, active_fraction=0.1).expanded()
+    G, h = qp.G.clone(), qp.h.clone()
+    G[:5, 1] = -G[:5, 0]  # five infeasible instances: the elastic path runs too
+    h[:5, :2] = -1.0
+    qp = QP(qp.Q, qp.q, G, h)
+    zt, it = QPLayer(kernel="torch")(qp)
+    zn, inn = QPLayer(kernel="numba")(qp)
+    assert torch.equal(it.status, inn.status)
+    assert bool((inn.status[:5] == RELAXED).all())
+    assert float((zt - zn).abs().max()) <= 1e-9
+    assert torch.equal(it.iterations[5:], inn.iterations[5:])
+
+
+def test_kernel_option_is_validated():
+    with pytest.raises(ValueError, match="kernel"):
+        QPLayer(kernel="cuda-magic")
