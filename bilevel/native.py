@@ -56,7 +56,7 @@ class NativeOptions:
     elastic_penalty: float = 1e3  # ρ of the ℓ1 relaxation, scaled by (1 + ‖q‖∞)
     polish: bool = True
     regularization: float | None = None  # δ of the KKT regularisation (relative)
-    refine_steps: int = 3
+    refine_steps: int = 1
     kernel: str = "auto"  # interior point: "auto" (compiled on CPU when possible) | "torch"
 
     def __post_init__(self) -> None:
@@ -259,7 +259,7 @@ def run_interior_point(
     if kernel == "torch" or not usable:
         return interior_point(Q, q, G, h, A, b, tol, max_iter)
     B, m, n = G.shape
-    arrays = [x.detach().to(torch.float64).numpy() for x in (Q, q, G, h)]
+    arrays = [np.ascontiguousarray(x.detach().to(torch.float64).numpy()) for x in (Q, q, G, h)]
     z, s = np.empty((B, n)), np.empty((B, m))
     lam = np.empty((B, m))
     iters = np.empty(B, dtype=np.int64)
@@ -464,7 +464,7 @@ def _solve(qp: QP, opt: NativeOptions) -> NativeSolution:
         iters = torch.zeros(B, dtype=torch.long, device=device)
         active = torch.zeros(B, 0, dtype=torch.bool, device=device)
 
-    z, lam, nu, polished, active = _polish(
+    z, lam, nu, polished, active, factor = _polish(
         Q, q, G, h, A, b, z, lam, nu_ipm, active, violated, rho, status, tol, delta, opt
     )
     if m == 0:
@@ -496,7 +496,7 @@ def _solve(qp: QP, opt: NativeOptions) -> NativeSolution:
         eq_duals=nu,
         polished=polished,
     )
-    return NativeSolution(z, info, qp, active, nu, violated, rho, delta)
+    return NativeSolution(z, info, qp, active, nu, violated, rho, delta, factor)
 
 
 def _elastic_kkt(
@@ -525,7 +525,7 @@ def _polish(
     Q: Tensor, q: Tensor, G: Tensor, h: Tensor, A: Tensor | None, b: Tensor | None,
     z: Tensor, lam: Tensor, nu: Tensor | None, active: Tensor, violated: Tensor,
     rho: Tensor, status: Tensor, tol: float, delta: float, opt: NativeOptions,
-) -> tuple[Tensor, Tensor, Tensor | None, Tensor, Tensor]:
+) -> tuple[Tensor, Tensor, Tensor | None, Tensor, Tensor, KKTFactor | None]:
     """Solve the binding-set KKT system and keep its point where it is certified.
 
     Round 1 uses the interior point's binding guess; where its point is infeasible or has
@@ -535,8 +535,8 @@ def _polish(
     the point needs) the multipliers are not unique and the minimum-norm ones can be
     negative: round 1's point is then kept if it is no worse than the interior-point
     iterate, with the interior point's λ. Otherwise the interior-point iterate is kept.
-    Returns z, λ (B, m), ν, the accepted mask and the final binding set (whose KKT
-    factorisation the backward pass builds when it needs it).
+    Returns z, λ (B, m), ν, the accepted mask, the final binding set and, when it is
+    still valid, round 1's KKT factorisation (else the backward pass builds it).
     """
     B, m, n = G.shape
     fixed = violated.to(G.dtype) * rho[:, None]
@@ -545,7 +545,7 @@ def _polish(
     if m == 0:
         factor = binding_kkt(Q, G, A, active, delta)
         zp, nup, mup = _binding_solve(factor, q_eff, h, b, opt.refine_steps)
-        return zp, lam, nup, usable & torch.isfinite(zp).all(-1), active
+        return zp, lam, nup, usable & torch.isfinite(zp).all(-1), active, factor
     scale = 1.0 + torch.maximum(h.abs().amax(-1), q.abs().amax(-1))
     relaxed = violated.any(-1)
     cap = torch.where(relaxed, rho, torch.full_like(rho, float("inf")))[:, None]
@@ -568,9 +568,9 @@ def _polish(
         dual = lam_full.amin(-1) >= -10 * tol * sc
         # ... and their binding rows' multipliers may not exceed ρ (else t > 0 pays).
         dual = dual & (lam_full <= pick(cap) * (1 + 1e-9) + 10 * tol * sc[:, None]).all(-1)
-        return zp, nup, lam_full, slack, feas, dual
+        return zp, nup, lam_full, slack, feas, dual, factor
 
-    zp1, nu1, lam1, slack1, feas1, dual1 = attempt(active)
+    zp1, nu1, lam1, slack1, feas1, dual1, factor1 = attempt(active)
     acc1 = feas1 & dual1
     active2 = (active & (lam1 >= 0)) | (~active & ~violated & (slack1 > 10 * tol * scale[:, None]))
     active2 = torch.where(acc1[:, None], active, active2)
@@ -578,7 +578,7 @@ def _polish(
     nu2 = nu1
     if not bool(acc1.all()):  # usually the interior point's guess is right everywhere
         idx = (~acc1).nonzero().squeeze(-1)
-        zs, nus, lams, _, feas_s, dual_s = attempt(active2[idx], idx)
+        zs, nus, lams, _, feas_s, dual_s, _ = attempt(active2[idx], idx)
         zp2, lam2, acc2 = zp1.index_copy(0, idx, zs), lam1.index_copy(0, idx, lams), (
             acc2.index_copy(0, idx, feas_s & dual_s))
         if nu1 is not None:
@@ -603,7 +603,9 @@ def _polish(
     if A is not None:
         nu = torch.where(c1, nu1, torch.where(c2, nu2, nu))
     final = torch.where(c2, active2, active)
-    return z, lam, nu, acc1 | acc2 | acc3, final
+    # Round 1's factorisation is the final one unless round 2 changed a binding set.
+    reuse = factor1 if not bool(acc2.any()) else None
+    return z, lam, nu, acc1 | acc2 | acc3, final, reuse
 
 
 def factor_rows(G: Tensor, factor: KKTFactor) -> Tensor:

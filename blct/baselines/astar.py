@@ -1,0 +1,367 @@
+"""A* on a lattice of team configurations (the paper's A* baseline).
+
+Configuration. A lattice node is ``(x, y, θ_p, ψ)``: the payload pose plus **one world
+heading ψ shared by both robots** (the ball joints leave headings free, so the planner
+picks them). Why a robot heading at all, and why one:
+
+* the robots' boxes are part of the collision model, so a node must fix their headings;
+* a shared heading covers both formations the scenarios need — *single file*
+  (``ψ = θ_p``: a 1.75 × 0.30 m bar that passes narrow corridors and tight corners) and
+  *side by side* (``ψ = θ_p ± π/2``: robots walking forward with the payload across the
+  corridor, as the wide-corridor starts are set up) — and every pose in between,
+  including the reconfiguration the side-by-side starts need in corridors too narrow to
+  turn a robot on the spot (rotate the payload while the robots keep their heading);
+* with both robots at one heading, the footprint is unchanged by ``θ_p → θ_p + π`` (the
+  identical robot boxes swap places) and by ``ψ → ψ + π`` (boxes and the anisotropic
+  velocity box are symmetric), so both angles are planned **modulo π**: ``headings``
+  steps of ``π / headings`` each (default 8, i.e. 22.5°). Returned paths are lifted back
+  to continuous angles that start at the simulator's own start angles, so the robots
+  stay the distinct robots they are.
+
+Moves: the 8 grid translations, each also combined with a ±1 payload-heading step
+(robots keep ψ), plus on-the-spot moves: payload ±1 step (robots keep ψ), robots ±1 step,
+and the whole team ±1 step (ψ turns with θ_p). Cost = the move's minimum execution time
+under the velocity limits (:func:`blct.baselines.paths.segment_time`), so the search
+prefers formations in which the robots walk forward (``v_x,max = 2 v_y,max``) instead of
+treating all directions alike, and a rotation costs what it takes to execute.
+
+Validity: :class:`~blct.baselines.footprint.CollisionChecker` (exact box tests with a
+``margin``) evaluated once for the whole lattice, vectorised, before the search; the
+search only reads the boolean mask. With the default margin 0.05 m, 0.1 m cells and
+22.5° steps, no point of any body moves farther between neighbouring nodes than the
+inflated walls cover, so checking nodes is enough at the walls' 0.2 m thickness.
+
+Heuristic: the scenario's geodesic distance of the payload centre to the goal
+(:mod:`blct.scenarios.geodesic`, Euclidean where no field is given), minus the goal
+radius, divided by the fastest possible payload speed ``hypot(v_x,max, v_y,max)``. It is a
+lower bound on the remaining time up to the field's few-centimetre resolution error near
+convex corners; ``heuristic_weight > 1`` gives a faster, bounded-suboptimal search.
+
+The lattice path is then shortcut (straight segments checked at 5 cm, kept only when no
+slower) to remove the lattice's zig-zags.
+"""
+
+from __future__ import annotations
+
+import heapq
+import math
+import time
+from dataclasses import dataclass
+from typing import Literal
+
+import numpy as np
+
+from ..config import SimParams
+from ..scenarios import Layout
+from ..scenarios.geodesic import lookup_numpy
+from .footprint import CollisionChecker
+from .paths import PlanResult, densify, lift_angle, segment_time, shortcut, wrap_half
+
+__all__ = ["AStarConfig", "AStarPlanner", "Lattice"]
+
+
+@dataclass(frozen=True)
+class AStarConfig:
+    """Settings of :class:`AStarPlanner`.
+
+    Attributes:
+        cell: lattice spacing of the payload centre (m).
+        headings: steps per π of the payload heading and of the robot heading.
+        margin: clearance kept from walls (m), see :class:`CollisionChecker`.
+        goal_radius: nodes whose payload centre is this close to the goal are goals (m);
+            below the simulator's 0.2 m tolerance so the tracker's last metres count.
+        heuristic: ``"geodesic"`` (the layout's field) or ``"euclidean"``.
+        heuristic_weight: multiplies the heuristic (1 = admissible A*).
+        max_expansions: give up after this many node expansions.
+        shortcut: post-process the lattice path by shortcutting.
+    """
+
+    cell: float = 0.1
+    headings: int = 8
+    margin: float = 0.05
+    goal_radius: float = 0.15
+    heuristic: Literal["geodesic", "euclidean"] = "geodesic"
+    heuristic_weight: float = 1.0
+    max_expansions: int = 1_000_000
+    shortcut: bool = True
+
+    def __post_init__(self) -> None:
+        if self.cell <= 0 or self.headings < 2 or self.margin < 0 or self.goal_radius <= 0:
+            raise ValueError(f"invalid A* configuration {self}")
+        if self.heuristic not in ("geodesic", "euclidean"):
+            raise ValueError(f"heuristic must be 'geodesic' or 'euclidean', got {self.heuristic}")
+        if self.heuristic_weight < 0:
+            raise ValueError("heuristic_weight must be >= 0")
+
+
+@dataclass
+class Lattice:
+    """The discretised configuration space of one map: cell centres and the validity mask.
+
+    ``valid[i, j, t, p]`` is the pose ``(xs[j], ys[i], t·π/T, p·π/T)``; the border cells
+    are marked invalid so every neighbour of an interior node is inside the array.
+    """
+
+    xs: np.ndarray
+    ys: np.ndarray
+    headings: int
+    valid: np.ndarray  # (ny, nx, T, T) bool
+
+    @property
+    def step(self) -> float:
+        return math.pi / self.headings
+
+    def poses(self, i: np.ndarray, j: np.ndarray, t: np.ndarray, p: np.ndarray) -> np.ndarray:
+        """Poses ``(..., 4)`` of lattice indices (angles in ``[0, π)``)."""
+        return np.stack([self.xs[j], self.ys[i], t * self.step, p * self.step], -1)
+
+    @classmethod
+    def build(cls, checker: CollisionChecker, lo: np.ndarray, hi: np.ndarray, cell: float,
+              headings: int) -> Lattice:
+        """Lattice over the rectangle ``[lo, hi]`` with its mask, computed in one batch."""
+        nx = int(math.floor((hi[0] - lo[0]) / cell + 1e-9)) + 1
+        ny = int(math.floor((hi[1] - lo[1]) / cell + 1e-9)) + 1
+        xs = lo[0] + cell * np.arange(nx)
+        ys = lo[1] + cell * np.arange(ny)
+        T = headings
+        ang = np.arange(T) * (math.pi / T)
+        # payload alone first: robots are only tested where the payload is clear
+        gy, gx, gt = np.meshgrid(ys, xs, ang, indexing="ij")
+        team = checker.team
+        hp = np.broadcast_to([0.5 * team.payload_length, 0.5 * team.payload_width],
+                             (*gx.shape, 2))
+        pay_ok = checker.bodies_valid(np.concatenate([np.stack([gx, gy, gt], -1), hp], -1))
+        pay_ok[[0, -1]] = False
+        pay_ok[:, [0, -1]] = False
+        ii, jj, tt = np.nonzero(pay_ok)
+        half = 0.5 * team.link_length
+        c, s = half * np.cos(ang[tt]), half * np.sin(ang[tt])
+        hr = (0.5 * team.robot_length, 0.5 * team.robot_width)
+        n = ii.size
+        centres = np.stack([
+            np.stack([xs[jj] + c, ys[ii] + s], -1), np.stack([xs[jj] - c, ys[ii] - s], -1),
+        ], 1)  # (n, 2, 2)
+        boxes = np.empty((n, 2, T, 5))
+        boxes[..., :2] = centres[:, :, None, :]
+        boxes[..., 2] = ang
+        boxes[..., 3], boxes[..., 4] = hr
+        rob_ok = checker.bodies_valid(boxes).all(1)  # (n, T)
+        valid = np.zeros((ny, nx, T, T), dtype=bool)
+        valid[ii, jj, tt] = rob_ok
+        return cls(xs=xs, ys=ys, headings=T, valid=valid)
+
+
+def _moves(T: int) -> list[tuple[int, int, int, int]]:
+    """``(di, dj, dt, dp)`` of every move (see the module docstring)."""
+    moves = []
+    for di in (-1, 0, 1):
+        for dj in (-1, 0, 1):
+            if (di, dj) != (0, 0):
+                moves += [(di, dj, dt, 0) for dt in (-1, 0, 1)]
+    moves += [(0, 0, 1, 0), (0, 0, -1, 0), (0, 0, 0, 1), (0, 0, 0, -1),
+              (0, 0, 1, 1), (0, 0, -1, -1)]
+    return moves
+
+
+class AStarPlanner:
+    """A* over the ``(x, y, θ_p mod π, ψ mod π)`` lattice (see the module docstring).
+
+    Args:
+        config: lattice and search settings.
+        params: team, limits and time step (the simulator's :class:`SimParams`).
+    """
+
+    def __init__(self, config: AStarConfig | None = None, params: SimParams | None = None):
+        self.config = config or AStarConfig()
+        self.params = params or SimParams()
+
+    # ------------------------------------------------------------------ public
+    def plan(self, layout: Layout) -> PlanResult:
+        """Plan from ``layout.start`` to ``layout.goal`` (heuristic from ``layout.field``)."""
+        lo = np.asarray(layout.field_origin, dtype=np.float64)
+        shape = np.asarray(layout.field.shape[::-1], dtype=np.float64)  # (W, H) cells
+        hi = lo + (shape - 1) * layout.field_resolution
+        field = None
+        if self.config.heuristic == "geodesic" and np.any(layout.field):
+            field = (layout.field, lo, layout.field_resolution)
+        return self.plan_problem(layout.walls, layout.start, layout.goal, lo, hi, field)
+
+    def plan_problem(
+        self,
+        walls: np.ndarray,
+        start: np.ndarray,
+        goal: np.ndarray,
+        lo: np.ndarray,
+        hi: np.ndarray,
+        field: tuple[np.ndarray, np.ndarray, float] | None = None,
+    ) -> PlanResult:
+        """Plan in the rectangle ``[lo, hi]`` among ``walls``.
+
+        Args:
+            walls: ``(W, 5)`` boxes.
+            start: ``(5,)`` simulator start state ``(x, y, θ_p, ψ₁, ψ₂)``.
+            goal: ``(2,)`` goal of the payload centre.
+            lo, hi: ``(2,)`` corners of the planning rectangle.
+            field: optional ``(grid, origin, resolution)`` geodesic field for the heuristic.
+        """
+        t0 = time.perf_counter()
+        cfg, params = self.config, self.params
+        start = np.asarray(start, dtype=np.float64)
+        goal = np.asarray(goal, dtype=np.float64)
+        checker = CollisionChecker(walls, params.team, cfg.margin)
+
+        def fail(reason: str, **info) -> PlanResult:
+            return PlanResult(False, None, reason, time.perf_counter() - t0, info=info)
+
+        if not checker.valid_one(start):
+            return fail("start in collision")
+        lat = Lattice.build(checker, np.asarray(lo, float), np.asarray(hi, float), cfg.cell,
+                            cfg.headings)
+        ny, nx, T, _ = lat.valid.shape
+        gx, gy = np.meshgrid(lat.xs, lat.ys)
+        goal_cell = np.hypot(gx - goal[0], gy - goal[1]) <= cfg.goal_radius
+        if not (lat.valid & goal_cell[:, :, None, None]).any():
+            return fail(f"goal unreachable: no collision-free lattice pose within "
+                        f"{cfg.goal_radius} m of the goal")
+        h = self._heuristic(gx, gy, goal, field)
+        sources = self._sources(lat, checker, start)
+        if not sources:
+            return fail("start not connected to the lattice (boxed in)")
+        nodes, cost, expanded = _search(lat, sources, goal_cell, h, self._move_table(lat),
+                                        cfg.max_expansions)
+        info = {"expanded": expanded, "lattice_nodes": int(lat.valid.size),
+                "valid_nodes": int(lat.valid.sum())}
+        if nodes is None:
+            reason = "no path" if expanded < cfg.max_expansions else "expansion limit"
+            return fail(reason, **info)
+        path = self._lift(lat, nodes, start)
+        if cfg.shortcut:
+            path = shortcut(path, checker, params)
+        info["lattice_path_nodes"] = len(nodes)
+        return PlanResult(True, path, "ok", time.perf_counter() - t0, cost=cost, info=info)
+
+    # ------------------------------------------------------------------ pieces
+    def _heuristic(self, gx: np.ndarray, gy: np.ndarray, goal: np.ndarray, field) -> np.ndarray:
+        """Per-cell lower bound on the time to the goal region, flat ``(ny·nx,)``."""
+        pts = np.stack([gx, gy], -1)
+        if field is None:
+            d = np.hypot(gx - goal[0], gy - goal[1])
+        else:
+            grid, origin, res = field
+            d = lookup_numpy(grid, origin, res, pts)
+        vmax = math.hypot(self.params.team.vx_max, self.params.team.vy_max)
+        h = np.maximum(d - self.config.goal_radius, 0.0) / vmax * self.config.heuristic_weight
+        return h.reshape(-1)
+
+    def _move_table(self, lat: Lattice) -> list[list[tuple[int, float]]]:
+        """Per ``(t, p)`` (flat ``t·T + p``): the moves' flat index offsets and costs."""
+        T, nx, cell = lat.headings, lat.xs.size, self.config.cell
+        moves = _moves(T)
+        table = []
+        for t in range(T):
+            for p in range(T):
+                qa = np.array([0.0, 0.0, t * lat.step, p * lat.step])
+                qb = np.array([[dj * cell, di * cell, (t + dt) * lat.step, (p + dp) * lat.step]
+                               for di, dj, dt, dp in moves])
+                cost = segment_time(qa, qb, self.params)
+                row = []
+                for (di, dj, dt, dp), c in zip(moves, cost):
+                    off = ((di * nx + dj) * T + (t + dt) % T - t) * T + (p + dp) % T - p
+                    row.append((int(off), float(c)))
+                table.append(row)
+        return table
+
+    def _sources(self, lat: Lattice, checker: CollisionChecker,
+                 start: np.ndarray) -> list[tuple[int, float]]:
+        """Lattice nodes near the start joined to it by a collision-free straight motion,
+        with the motion's time as their initial cost."""
+        T, step, cell = lat.headings, lat.step, self.config.cell
+        lo = np.array([lat.xs[0], lat.ys[0]])
+        fj, fi = (start[:2] - lo) / cell
+        psi = start[3] + 0.5 * float(wrap_half(start[4] - start[3]))
+        cands = []
+        for i in (math.floor(fi), math.floor(fi) + 1):
+            for j in (math.floor(fj), math.floor(fj) + 1):
+                for t in (math.floor(start[2] / step), math.floor(start[2] / step) + 1):
+                    for p in (math.floor(psi / step), math.floor(psi / step) + 1):
+                        if 0 <= i < lat.ys.size and 0 <= j < lat.xs.size:
+                            cands.append((i, j, t % T, p % T))
+        out = []
+        q0 = np.array([start[0], start[1], start[2], psi])
+        for i, j, t, p in cands:
+            if not lat.valid[i, j, t, p]:
+                continue
+            q = lat.poses(np.array(i), np.array(j), np.array(t), np.array(p))
+            q = np.array([q[0], q[1], start[2] + float(wrap_half(q[2] - start[2])),
+                          psi + float(wrap_half(q[3] - psi))])
+            # the motion from the true start (each robot its own heading) to the node
+            full0 = start
+            full1 = np.array([q[0], q[1], q[2], start[3] + float(wrap_half(q[3] - start[3])),
+                              start[4] + float(wrap_half(q[3] - start[4]))])
+            seg = densify(np.stack([full0, full1]), 0.05, self.params.team)
+            if checker.valid(seg).all():
+                node = ((i * lat.xs.size + j) * T + t) * T + p
+                out.append((node, float(segment_time(q0, q, self.params))))
+        return out
+
+    def _lift(self, lat: Lattice, nodes: list[int], start: np.ndarray) -> np.ndarray:
+        """Lattice nodes → lifted poses, prefixed by the start pose (shared heading)."""
+        T = lat.headings
+        idx = np.array(nodes)
+        p, rest = idx % T, idx // T
+        t, rest = rest % T, rest // T
+        j, i = rest % lat.xs.size, rest // lat.xs.size
+        q = lat.poses(i, j, t, p)
+        psi0 = start[3] + 0.5 * float(wrap_half(start[4] - start[3]))
+        q[:, 2] = lift_angle(q[:, 2], start[2], math.pi)
+        q[:, 3] = lift_angle(q[:, 3], psi0, math.pi)
+        return np.concatenate([[[start[0], start[1], start[2], psi0]], q], 0)
+
+
+def _search(
+    lat: Lattice,
+    sources: list[tuple[int, float]],
+    goal_cell: np.ndarray,
+    h: np.ndarray,
+    table: list[list[tuple[int, float]]],
+    max_expansions: int,
+) -> tuple[list[int] | None, float, int]:
+    """A* with a binary heap over the flat mask; returns (node path, cost, expansions)."""
+    TT = lat.headings**2
+    valid = lat.valid.reshape(-1).tobytes()
+    is_goal = goal_cell.reshape(-1).tobytes()
+    hl = h.tolist()
+    n = len(valid)
+    g = [math.inf] * n
+    parent = [-1] * n
+    closed = bytearray(n)
+    heap: list[tuple[float, float, int]] = []
+    for node, c in sources:
+        if c < g[node]:
+            g[node] = c
+            heapq.heappush(heap, (c + hl[node // TT], c, node))
+    push, pop = heapq.heappush, heapq.heappop
+    expanded = 0
+    while heap:
+        _, gn, node = pop(heap)
+        if closed[node]:
+            continue
+        closed[node] = 1
+        if is_goal[node // TT]:
+            path = [node]
+            while parent[path[-1]] >= 0:
+                path.append(parent[path[-1]])
+            return path[::-1], gn, expanded
+        expanded += 1
+        if expanded >= max_expansions:
+            break
+        for off, c in table[node % TT]:
+            nb = node + off
+            if not valid[nb] or closed[nb]:
+                continue
+            ng = gn + c
+            if ng < g[nb]:
+                g[nb] = ng
+                parent[nb] = node
+                push(heap, (ng + hl[nb // TT], ng, nb))
+    return None, math.inf, expanded
