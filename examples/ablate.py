@@ -52,6 +52,12 @@ def steps_to(rows: list[dict[str, str]], key: str, level: float) -> float:
     return float("nan")
 
 
+def _series(rows: list[dict[str, str]], key: str) -> tuple[list[float], list[float]]:
+    pts = [(float(r["steps"]) / 1e3, float(r[key])) for r in rows
+           if r.get(key) not in (None, "")]
+    return [p[0] for p in pts], [p[1] for p in pts]
+
+
 def collect(out: Path) -> list[dict]:
     results = []
     for ev in sorted(out.glob("**/eval.json")):
@@ -67,8 +73,8 @@ def collect(out: Path) -> list[dict]:
             "collision": summary["collision_rate"],
             "steps_to_80": steps_to(rows, "val/success_rate", 0.8),
             "active_constraints": float(np.mean(active)) if active else float("nan"),
-            "curve": ([float(r["steps"]) for r in rows],
-                      [float(r.get("episode/success_smoothed") or "nan") for r in rows]),
+            "curve": _series(rows, "episode/success_smoothed"),
+            "val_curve": _series(rows, "val/success_rate"),
         })
     return results
 
@@ -111,16 +117,23 @@ def plot(results: list[dict], out: Path) -> None:
     import matplotlib.pyplot as plt
 
     scen = sorted({r["scenario"] for r in results})
-    fig, axes = plt.subplots(1, len(scen), figsize=(4.2 * len(scen), 3.2), squeeze=False)
-    for ax, s in zip(axes[0], scen):
-        for i, mode in enumerate(MODES):
-            for j, r in enumerate(x for x in results if x["scenario"] == s and x["mode"] == mode):
-                ax.plot(*r["curve"], color=f"C{i}", alpha=0.8, label=mode if j == 0 else None)
-        ax.set_title(s)
-        ax.set_xlabel("environment steps")
-        ax.set_ylabel("training success (smoothed)")
-        ax.grid(alpha=0.3)
-        ax.legend(fontsize=7)
+    fig, axes = plt.subplots(2, len(scen), figsize=(4.2 * len(scen), 6.0), squeeze=False)
+    for col, s in enumerate(scen):
+        for row, (key, label) in enumerate((
+                ("val_curve", "validation success (held-out maps)"),
+                ("curve", "training success (smoothed)"))):
+            ax = axes[row][col]
+            for i, mode in enumerate(MODES):
+                runs = [x for x in results if x["scenario"] == s and x["mode"] == mode]
+                for j, r in enumerate(runs):
+                    ax.plot(*r[key], "o-" if row == 0 else "-", color=f"C{i}", alpha=0.75,
+                            markersize=3, label=mode if j == 0 else None)
+            ax.set_title(s)
+            ax.set_xlabel("environment steps (thousands)")
+            ax.set_ylabel(label)
+            ax.set_ylim(-0.02, 1.02)
+            ax.grid(alpha=0.3)
+            ax.legend(fontsize=7)
     fig.tight_layout()
     fig.savefig(out / "ablation_curves.png", dpi=110)
     plt.close(fig)

@@ -27,9 +27,13 @@ treating all directions alike, and a rotation costs what it takes to execute.
 
 Validity: :class:`~blct.baselines.footprint.CollisionChecker` (exact box tests with a
 ``margin``) evaluated once for the whole lattice, vectorised, before the search; the
-search only reads the boolean mask. With the default margin 0.05 m, 0.1 m cells and
-22.5° steps, no point of any body moves farther between neighbouring nodes than the
-inflated walls cover, so checking nodes is enough at the walls' 0.2 m thickness.
+search only reads the boolean mask. Valid end nodes do not make a valid edge, though: a
+point of a body that moves ``d`` between two nodes can pass up to ``d/2`` outside both
+end poses, and a 22.5° payload turn moves the robots 0.22 m, more than twice the margin
+(a robot corner did clip a bottleneck's wall corner that way). So edges are checked
+*lazily*: the found path's edges are densified (no body point moving more than 5 cm
+between checks) and tested exactly; any failing edge is removed from the graph and the
+search repeated (rarely more than once or twice; at most ``edge_repairs`` times).
 
 Heuristic: the scenario's geodesic distance of the payload centre to the goal
 (:mod:`blct.scenarios.geodesic`, Euclidean where no field is given), minus the goal
@@ -74,6 +78,8 @@ class AStarConfig:
         heuristic_weight: multiplies the heuristic (1 = admissible A*).
         max_expansions: give up after this many node expansions.
         shortcut: post-process the lattice path by shortcutting.
+        edge_repairs: how many times a path with a colliding edge may be re-searched.
+        check_step: largest motion of any body point between exact edge checks (m).
     """
 
     cell: float = 0.1
@@ -84,9 +90,12 @@ class AStarConfig:
     heuristic_weight: float = 1.0
     max_expansions: int = 1_000_000
     shortcut: bool = True
+    edge_repairs: int = 20
+    check_step: float = 0.05
 
     def __post_init__(self) -> None:
-        if self.cell <= 0 or self.headings < 2 or self.margin < 0 or self.goal_radius <= 0:
+        if (self.cell <= 0 or self.headings < 2 or self.margin < 0 or self.goal_radius <= 0
+                or self.check_step <= 0 or self.edge_repairs < 0):
             raise ValueError(f"invalid A* configuration {self}")
         if self.heuristic not in ("geodesic", "euclidean"):
             raise ValueError(f"heuristic must be 'geodesic' or 'euclidean', got {self.heuristic}")
@@ -217,7 +226,6 @@ class AStarPlanner:
             return fail("start in collision")
         lat = Lattice.build(checker, np.asarray(lo, float), np.asarray(hi, float), cfg.cell,
                             cfg.headings)
-        ny, nx, T, _ = lat.valid.shape
         gx, gy = np.meshgrid(lat.xs, lat.ys)
         goal_cell = np.hypot(gx - goal[0], gy - goal[1]) <= cfg.goal_radius
         if not (lat.valid & goal_cell[:, :, None, None]).any():
@@ -227,16 +235,27 @@ class AStarPlanner:
         sources = self._sources(lat, checker, start)
         if not sources:
             return fail("start not connected to the lattice (boxed in)")
-        nodes, cost, expanded = _search(lat, sources, goal_cell, h, self._move_table(lat),
-                                        cfg.max_expansions)
-        info = {"expanded": expanded, "lattice_nodes": int(lat.valid.size),
-                "valid_nodes": int(lat.valid.sum())}
-        if nodes is None:
-            reason = "no path" if expanded < cfg.max_expansions else "expansion limit"
-            return fail(reason, **info)
-        path = self._lift(lat, nodes, start)
+        table = self._move_table(lat)
+        info = {"expanded": 0, "lattice_nodes": int(lat.valid.size),
+                "valid_nodes": int(lat.valid.sum()), "edge_repairs": 0}
+        removed: set[int] = set()
+        while True:
+            nodes, cost, expanded = _search(lat, sources, goal_cell, h, table,
+                                            cfg.max_expansions, removed)
+            info["expanded"] += expanded
+            if nodes is None:
+                reason = "no path" if expanded < cfg.max_expansions else "expansion limit"
+                return fail(reason, **info)
+            path = self._lift(lat, nodes, start)
+            bad = self._colliding_edges(path[1:], nodes, checker, lat.valid.size)
+            if not bad:
+                break
+            if info["edge_repairs"] >= cfg.edge_repairs:
+                return fail("edge repair limit", **info)
+            removed |= bad
+            info["edge_repairs"] += 1
         if cfg.shortcut:
-            path = shortcut(path, checker, params)
+            path = shortcut(path, checker, params, step=cfg.check_step)
         info["lattice_path_nodes"] = len(nodes)
         return PlanResult(True, path, "ok", time.perf_counter() - t0, cost=cost, info=info)
 
@@ -304,6 +323,17 @@ class AStarPlanner:
                 out.append((node, float(segment_time(q0, q, self.params))))
         return out
 
+    def _colliding_edges(self, poses: np.ndarray, nodes: list[int], checker: CollisionChecker,
+                         n: int) -> set[int]:
+        """Keys ``a·n + b`` of the path's lattice edges ``a → b`` that fail the exact check."""
+        if len(nodes) < 2:
+            return set()
+        segs = [densify(poses[k : k + 2], self.config.check_step, self.params.team)
+                for k in range(len(nodes) - 1)]
+        starts = np.cumsum([0] + [len(sg) for sg in segs[:-1]])
+        free = np.logical_and.reduceat(checker.valid(np.concatenate(segs, 0)), starts)
+        return {nodes[k] * n + nodes[k + 1] for k in np.nonzero(~free)[0]}
+
     def _lift(self, lat: Lattice, nodes: list[int], start: np.ndarray) -> np.ndarray:
         """Lattice nodes → lifted poses, prefixed by the start pose (shared heading)."""
         T = lat.headings
@@ -325,8 +355,10 @@ def _search(
     h: np.ndarray,
     table: list[list[tuple[int, float]]],
     max_expansions: int,
+    removed: set[int],
 ) -> tuple[list[int] | None, float, int]:
-    """A* with a binary heap over the flat mask; returns (node path, cost, expansions)."""
+    """A* with a binary heap over the flat mask, without the ``removed`` edges (keys
+    ``a·n + b``); returns (node path, cost, expansions)."""
     TT = lat.headings**2
     valid = lat.valid.reshape(-1).tobytes()
     is_goal = goal_cell.reshape(-1).tobytes()
@@ -357,7 +389,7 @@ def _search(
             break
         for off, c in table[node % TT]:
             nb = node + off
-            if not valid[nb] or closed[nb]:
+            if not valid[nb] or closed[nb] or (removed and node * n + nb in removed):
                 continue
             ng = gn + c
             if ng < g[nb]:

@@ -45,8 +45,8 @@ class PlanResult:
         path: ``(K, 4)`` lifted poses ``(x, y, θ_p, ψ)`` from the start, or ``None``.
         reason: ``"ok"`` or why planning failed (start in collision, goal unreachable, ...).
         planning_time: wall time of the query (s, one thread).
-        cost: the planner's cost of the returned path (A*: execution time in s; RRT*: the
-            OMPL path-length objective); ``inf`` without a path.
+        cost: the planner's own cost (A*: the lattice path's minimum execution time in s,
+            before shortcutting; RRT*: OMPL's path-length objective); ``inf`` without a path.
         info: planner-specific counters (expansions, lattice size, OMPL status, ...).
     """
 
