@@ -16,6 +16,6 @@ if [ ! -f "$stamp" ] || [ "$(cat "$stamp")" != "$want" ]; then
   echo "[setup] installing torch==2.13.0 and the project (this takes a few minutes once)"
   .venv/bin/python -m pip install -q --upgrade pip
   .venv/bin/python -m pip install -q "torch==2.13.0"
-  .venv/bin/python -m pip install -q -e ".[dev,sweep]"
+  .venv/bin/python -m pip install -q -e ".[dev,sweep,baselines]"
   echo "$want" > "$stamp"
 fi
