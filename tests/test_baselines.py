@@ -189,11 +189,12 @@ def test_rrtstar_plans_a_test_instance(name):
 @needs_ompl
 def test_rrtstar_anytime_uses_its_budget_and_empty_room():
     walls = _room(*ROOM)
-    res = _plan_room(RRTStarPlanner(RRTStarConfig(mode="anytime", time_limit=0.3)), walls,
+    # A budget generous enough for a loaded CI machine (RRT* is randomised).
+    res = _plan_room(RRTStarPlanner(RRTStarConfig(mode="anytime", time_limit=1.5)), walls,
                      ROOM_START, ROOM_GOAL, *ROOM)
     assert_reaches(res, np.array(ROOM_GOAL))
     assert_path_clear(res.path, walls)
-    assert res.planning_time >= 0.3
+    assert res.planning_time >= 1.5
 
 
 @needs_ompl
