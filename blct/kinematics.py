@@ -102,3 +102,18 @@ def team_boxes(state: Tensor, team) -> Tensor:
     r1 = torch.cat([pos[:, 0], state[:, 3:4], half_r.expand(N, 2)], -1)
     r2 = torch.cat([pos[:, 1], state[:, 4:5], half_r.expand(N, 2)], -1)
     return torch.stack([payload, r1, r2], 1)
+
+
+def saturate(state: Tensor, z: Tensor, team, omega_payload_max: float) -> Tensor:
+    """Scale commands uniformly so every robot's own-frame limits and the rate limits hold.
+
+    Uniform scaling keeps the direction of motion (a clip per component would not).
+    """
+    v = robot_frame_velocities(state.to(z.dtype), z, team.link_length)  # (N, 2, 2)
+    ratio = torch.stack([
+        v[..., 0].abs().amax(-1) / team.vx_max,
+        v[..., 1].abs().amax(-1) / team.vy_max,
+        z[:, 3:5].abs().amax(-1) / team.omega_max,
+        z[:, 2].abs() / omega_payload_max,
+    ], -1).amax(-1)
+    return z / ratio.clamp_min(1.0)[:, None]

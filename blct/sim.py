@@ -28,6 +28,7 @@ from .kinematics import (
     robot_frame_velocities,
     robot_positions,
     robot_velocity_matrix,
+    saturate,
     team_boxes,
 )
 from .lower_level import constraint_rows
@@ -195,15 +196,7 @@ class DQCTSim:
     # ------------------------------------------------------------------ dynamics
     def saturate(self, z: Tensor) -> Tensor:
         """Scale commands uniformly so every robot's own-frame limits hold."""
-        t = self.params.team
-        v = robot_frame_velocities(self.state, z, t.link_length)  # (N, 2, 2)
-        ratio = torch.stack([
-            v[..., 0].abs().amax(-1) / t.vx_max,
-            v[..., 1].abs().amax(-1) / t.vy_max,
-            z[:, 3:5].abs().amax(-1) / t.omega_max,
-            z[:, 2].abs() / self.params.lower.omega_payload_max,
-        ], -1).amax(-1)
-        return z / ratio.clamp_min(1.0)[:, None]
+        return saturate(self.state, z, self.params.team, self.params.lower.omega_payload_max)
 
     def _track(self, z: Tensor) -> Tensor:
         """Optional locomotion model: first-order lag and noise on each robot's velocity."""

@@ -42,7 +42,7 @@ from bilevel.layer import QPLayer
 
 from ..config import SimParams
 from ..evaluate import EvalResult, evaluate
-from ..kinematics import robot_frame_velocities
+from ..kinematics import saturate
 from ..lower_level import DQCTLowerLevel, box_only
 from ..scenarios import Layout, test_set
 from .paths import PlanResult, densify, path_times
@@ -178,15 +178,7 @@ class PathTracker:
 
     def scale(self, state: Tensor, z: Tensor) -> Tensor:
         """Scale commands uniformly into every robot's own-frame box and the rate limits."""
-        t = self.params.team
-        v = robot_frame_velocities(state.to(z.dtype), z, t.link_length)
-        ratio = torch.stack([
-            v[..., 0].abs().amax(-1) / t.vx_max,
-            v[..., 1].abs().amax(-1) / t.vy_max,
-            z[:, 3:5].abs().amax(-1) / t.omega_max,
-            z[:, 2].abs() / self.params.lower.omega_payload_max,
-        ], -1).amax(-1)
-        return z / ratio.clamp_min(1.0)[:, None]
+        return saturate(state, z, self.params.team, self.params.lower.omega_payload_max)
 
     def __call__(self, state: Tensor, context: dict[str, Tensor]) -> Tensor:
         """Executed team command ``(N, 5)``: pursuit, uniform scaling, velocity-limit QP."""
