@@ -188,6 +188,7 @@ def write_episode_gif(
     fps: float = 10,
     rays: bool = False,
     size: tuple[int, int] = (480, 480),
+    every: int = 1,
 ) -> dict[str, Any]:
     """Roll out one episode with ``controller`` and write it as a GIF.
 
@@ -203,6 +204,9 @@ def write_episode_gif(
     from .envs import DQCTEnv
     from .sim import DQCTSim
 
+    if int(every) < 1:
+        raise ValueError(f"every must be a positive integer, got {every}")
+    every = int(every)
     env = getattr(env_or_sim, "unwrapped", env_or_sim)
     frames: list[np.ndarray] = []
     metrics: dict[str, float] = {}
@@ -214,7 +218,8 @@ def write_episode_gif(
         while steps < limit:
             obs, _, terminated, truncated, info = env_or_sim.step(controller(obs))
             steps += 1
-            frames.append(env.render_rgb(rays=rays, size=size))
+            if terminated or truncated or steps % every == 0 or steps == limit:
+                frames.append(env.render_rgb(rays=rays, size=size))
             if terminated or truncated:
                 metrics = dict(info.get("episode_metrics", {}))
                 break
@@ -256,7 +261,8 @@ def write_episode_gif(
                                                state=st, instance=k, title=title))
                     break
                 trail.append(sim.state[env_index, :2].cpu().double().numpy())
-                frames.append(render_frame(sim, env_index, np.stack(trail), rays, size))
+                if steps % every == 0 or steps == limit:
+                    frames.append(render_frame(sim, env_index, np.stack(trail), rays, size))
         finally:
             del sim._reset_envs  # back to the class's method
     else:

@@ -1,0 +1,92 @@
+"""Reproduce the paper's Table I and Fig. 3: A*, RRT*, plain RL and BLCT on the test sets.
+
+    python examples/compare.py                                  # all scenarios, all methods
+    python examples/compare.py --scenarios left --methods astar blct --instances 10
+    python examples/compare.py --checkpoints blct.left=runs/x/checkpoints/best.pt
+    python examples/compare.py --checkpoints my_checkpoints.json  # {method: {scenario: path}}
+    python examples/compare.py --verify-solvability             # rewrite blct/data/solvability.json
+
+Writes ``table1.{md,csv,tex}``, ``fig3_boxplots.png``, ``gifs/`` and ``summary.json`` into
+``--out``. A learned checkpoint that does not exist is trained first through
+``examples/dqct.py`` (``--no-train`` makes that an error). Everything reusable is in
+:mod:`blct.compare`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+from blct import compare, scenarios
+
+
+def parse_checkpoints(items: list[str]) -> dict[str, dict[str, str]]:
+    """``method.scenario=path`` items, or one JSON object / JSON file of that mapping."""
+    if len(items) == 1 and (items[0].lstrip().startswith("{") or items[0].endswith(".json")):
+        text = items[0] if items[0].lstrip().startswith("{") else Path(items[0]).read_text()
+        return {m: dict(v) for m, v in json.loads(text).items()}
+    out: dict[str, dict[str, str]] = {}
+    for item in items:
+        key, sep, path = item.partition("=")
+        method, dot, scen = key.partition(".")
+        if not (sep and dot and path):
+            raise SystemExit(f"--checkpoints: expected method.scenario=path, got {item!r}")
+        out.setdefault(method, {})[scen] = path
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--scenarios", nargs="+", default=list(compare.SCENARIO_ORDER),
+                    choices=scenarios.SCENARIOS)
+    ap.add_argument("--methods", nargs="+", default=list(compare.METHODS),
+                    choices=compare.METHODS)
+    ap.add_argument("--checkpoints", nargs="*", default=[],
+                    help="method.scenario=path items or a JSON mapping (default: "
+                    "blct.compare.DEFAULT_CHECKPOINTS)")
+    ap.add_argument("--out", default="results/compare")
+    ap.add_argument("--instances", type=int, default=None,
+                    help="evaluate the first N test instances only (default: all 100)")
+    ap.add_argument("--no-gifs", action="store_true")
+    ap.add_argument("--no-alone", action="store_true",
+                    help="skip timing every instance on its own (batch of one)")
+    ap.add_argument("--no-train", action="store_true",
+                    help="fail instead of training a missing checkpoint")
+    ap.add_argument("--solvability", default=None,
+                    help="solvability JSON (default: blct/data/solvability.json)")
+    ap.add_argument("--verify-solvability", action="store_true",
+                    help="run the generous A* on the scenarios' test instances, update "
+                    "blct/data/solvability.json (or --solvability) and exit")
+    args = ap.parse_args(argv)
+
+    start = time.perf_counter()
+    if args.verify_solvability:
+        data = compare.verify_solvability(args.scenarios)
+        path = compare.write_solvability(data, args.solvability)
+        for s, tags in data["scenarios"].items():
+            print(f"{s}: {sum(tags)}/{len(tags)} solvable "
+                  f"(geometric pre-check: {sum(data['geometric'][s])})")
+        print(f"wrote {path} in {time.perf_counter() - start:.0f} s")
+        return 0
+    tags = None
+    if args.solvability is not None:
+        tags = compare.load_solvability(args.solvability)
+        if tags is None:
+            print(f"error: {args.solvability} not found", file=sys.stderr)
+            return 2
+    summary = compare.run_comparison(
+        args.scenarios, args.methods, parse_checkpoints(args.checkpoints), args.out,
+        instances=args.instances, gifs=not args.no_gifs, train_missing=not args.no_train,
+        solvability=tags, alone=not args.no_alone,
+    )
+    print()
+    print((Path(args.out) / "table1.md").read_text())
+    print(f"wall time {summary['wall_time_s']:.0f} s; wrote {args.out}/")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
