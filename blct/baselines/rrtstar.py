@@ -192,7 +192,12 @@ class RRTStarPlanner:
         si.setStateValidityCheckingResolution(cfg.check_step / space.getMaximumExtent())
         si.setup()
 
-        psi0 = start[3] + 0.5 * float(wrap_half(start[4] - start[3]))
+        # The planner's state has one shared robot heading: start from the mean of the two,
+        # or from either robot's own heading when the mean pose grazes a wall.
+        candidates = (start[3] + 0.5 * float(wrap_half(start[4] - start[3])), start[3], start[4])
+        psi0 = next((c for c in candidates if valid((start[0], start[1], start[2], c))), None)
+        if psi0 is None:
+            return fail("start: no shared robot heading is collision-free at the start pose")
         s0 = si.allocState()
         s0[0].setXY(float(start[0]), float(start[1]))
         s0[0].setYaw(float(start[2]))
