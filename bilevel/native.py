@@ -608,14 +608,6 @@ def _polish(
     return z, lam, nu, acc1 | acc2 | acc3, final, reuse
 
 
-def factor_rows(G: Tensor, factor: KKTFactor) -> Tensor:
-    """The binding rows C (B, k, n) of G in the factor's compact order (padding zeroed)."""
-    B, _, n = G.shape
-    k = factor.idx.shape[1]
-    C = torch.gather(G, 1, factor.idx.unsqueeze(-1).expand(B, k, n))
-    return C * factor.mask.unsqueeze(-1)
-
-
 def implicit_backward(
     sol: NativeSolution, grad_z: Tensor, refine_steps: int
 ) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor | None, Tensor | None]:

@@ -87,7 +87,6 @@ class DQCTSim:
         self.ep_return = z(N)
         self.path_length = z(N)
         self.prev_dist = z(N)
-        self._draws = 0
 
     # ------------------------------------------------------------------ set-up
     def _ray_directions(self) -> Tensor:
@@ -101,7 +100,6 @@ class DQCTSim:
     def _draw(self, envs: Tensor) -> Tensor:
         if self.fixed_assignment:
             return envs % len(self.pool)
-        self._draws += 1
         draw = torch.randint(len(self.pool), (envs.numel(),), generator=self.generator)
         return draw.to(self.device)
 

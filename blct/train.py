@@ -294,26 +294,8 @@ def run_evaluation(ppo: PPO, cfg: dict[str, Any], run_dir: Path) -> dict[str, An
     return summary
 
 
-def write_test_gif(ppo: PPO, cfg: dict[str, Any], path: Path, instance: int = 0) -> None:
-    """Roll out the policy on one test instance and write the frames to a GIF."""
-    from .render import render_frame, write_gif
+def write_test_gif(ppo: PPO, cfg: dict[str, Any], path: Path) -> None:
+    """Roll out the policy on test instance 0 and write the frames to a GIF."""
+    from .render import write_episode_gif
 
-    layouts = scenarios.test_set(cfg["scenario"]["name"])[instance : instance + 1]
-    sim = DQCTSim(scenarios.stack(layouts), 1, sim_params(cfg), fixed_assignment=True,
-                  device=cfg.get("device", "cpu"))
-    obs, context = sim.reset(seed=0)
-    trail = [sim.state[0, :2].cpu().numpy()]
-    frames = [render_frame(sim, 0, trail=None)]
-    import numpy as np
-
-    for _ in range(sim.params.max_steps):
-        action = ppo.predict(obs, context, deterministic=True)
-        prev = sim.state.clone()
-        obs, _, term, trunc, context, _ = sim.step(action)
-        if bool((term | trunc).any()):
-            sim.state = prev  # show the last pose before the autoreset
-            frames.append(render_frame(sim, 0, trail=np.stack(trail)))
-            break
-        trail.append(sim.state[0, :2].cpu().numpy())
-        frames.append(render_frame(sim, 0, trail=np.stack(trail)))
-    write_gif(frames, path, fps=10)
+    write_episode_gif(make_eval_sim(cfg, 1), policy_controller(ppo), path, seed=0)
