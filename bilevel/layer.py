@@ -36,7 +36,7 @@ class _NativeQPFunction(torch.autograd.Function):
 
     @staticmethod
     def forward(ctx: Any, options: native.NativeOptions, holder: list, Q, q, G, h, A, b):
-        sol = native.solve(QP(Q, q, G, h, A, b), options)
+        sol = native.solve(QP.trusted(Q, q, G, h, A, b), options)
         ctx.sol = sol
         ctx.options = options
         ctx.shapes = (Q, q, G, h, A, b)

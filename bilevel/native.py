@@ -57,11 +57,19 @@ class NativeOptions:
     polish: bool = True
     regularization: float | None = None  # δ of the KKT regularisation (relative)
     refine_steps: int = 1
-    kernel: str = "auto"  # interior point: "auto" (compiled on CPU when possible) | "torch"
+    kernel: str = "auto"  # "auto" (compiled code on CPU when possible) | "torch" | "numba"
+    # "auto": the compiled dual active-set method where it applies (CPU, no equality rows,
+    # kernel != "torch"), with the interior point for what it cannot certify;
+    # "interior_point": always the interior point (+ polish, elastic fallback).
+    method: str = "auto"
+    active_set_tol: float = 1e-10  # relative row violation the active-set method accepts
 
     def __post_init__(self) -> None:
         if self.kernel not in ("auto", "torch", "numba"):
             raise ValueError(f"NativeOptions.kernel must be auto|torch|numba, not {self.kernel!r}")
+        if self.method not in ("auto", "interior_point"):
+            raise ValueError(
+                f"NativeOptions.method must be auto|interior_point, not {self.method!r}")
         if self.max_iter < 1:
             raise ValueError(f"NativeOptions.max_iter must be ≥ 1, got {self.max_iter}")
 
@@ -336,6 +344,18 @@ def _binding_solve(
 
 
 @dataclass
+class CompiledFactors:
+    """Per-instance factors of the active-set kernel's working set (numpy, float64)."""
+
+    L: np.ndarray  # (B, n, n) chol(Q)
+    WA: np.ndarray  # (B, n, n) first k rows: working rows of G·L⁻ᵀ
+    R: np.ndarray  # (B, n, n) chol(W_A W_Aᵀ), k×k
+    k: np.ndarray  # (B,) working-set size
+    order: np.ndarray  # (B, n) working rows' indices
+    valid: np.ndarray  # (B,) instances these factors describe
+
+
+@dataclass
 class NativeSolution:
     """A solved batch; the binding-set KKT factorisation is built on first use.
 
@@ -351,6 +371,8 @@ class NativeSolution:
     rho: Tensor  # (B,)
     delta: float
     _factor: KKTFactor | None = None
+    compiled: bool = False  # backward through the compiled adjoint (CPU, no equality rows)
+    factors: CompiledFactors | None = None  # the active-set kernel's, reused by the adjoint
 
     @property
     def factor(self) -> KKTFactor:
@@ -409,12 +431,76 @@ def solve(qp: QP, options: NativeOptions = NativeOptions()) -> NativeSolution:
     with torch.no_grad():
         if qp.dtype == torch.float64:
             return _solve(qp.expanded(), options)
-        wide = QP(*(None if x is None else x.double() for x in (
+        wide = QP.trusted(*(None if x is None else x.double() for x in (
             qp.Q, qp.q, qp.G, qp.h, qp.A, qp.b)))
         return _solve(wide.expanded(), options).to(qp.dtype)
 
 
+def _compiled_applies(qp: QP, opt: NativeOptions) -> bool:
+    from . import kernels
+
+    return (kernels.AVAILABLE and opt.kernel != "torch" and qp.A is None
+            and qp.G.device.type == "cpu")
+
+
 def _solve(qp: QP, opt: NativeOptions) -> NativeSolution:
+    """Dispatch: compiled dual active set where it applies, else the interior point."""
+    if opt.method == "auto" and _compiled_applies(qp, opt) and qp.G.shape[-2] > 0:
+        return _solve_active_set(qp, opt)
+    sol = _solve_interior_point(qp, opt)
+    sol.compiled = _compiled_applies(qp, opt)
+    return sol
+
+
+def _numpy(x: Tensor) -> np.ndarray:
+    return np.ascontiguousarray(x.detach().to(torch.float64).numpy())
+
+
+def _solve_active_set(qp: QP, opt: NativeOptions) -> NativeSolution:
+    """The compiled dual active-set method; uncertified instances go to the interior point."""
+    from . import active_set
+
+    Q, q, G, h = qp.Q, qp.q, qp.G, qp.h
+    B, m, n = G.shape
+    z, lam = np.empty((B, n)), np.empty((B, m))
+    act = np.empty((B, m), dtype=np.bool_)
+    steps, code = np.empty(B, dtype=np.int64), np.empty(B, dtype=np.int64)
+    res = np.empty((B, 2))
+    factors = CompiledFactors(np.empty((B, n, n)), np.empty((B, n, n)), np.empty((B, n, n)),
+                              np.empty(B, dtype=np.int64), np.empty((B, n), dtype=np.int64),
+                              np.empty(B, dtype=np.bool_))
+    active_set.solve_batch(_numpy(Q), _numpy(q), _numpy(G), _numpy(h), opt.active_set_tol,
+                           3 * (m + n), z, lam, act, steps, code, res, factors.L, factors.WA,
+                           factors.R, factors.k, factors.order)
+    certified = code == active_set.CERTIFIED
+    factors.valid[:] = certified
+    zt, lamt = torch.from_numpy(z), torch.from_numpy(lam)
+    active, iters = torch.from_numpy(act), torch.from_numpy(steps)
+    primal, dual = torch.from_numpy(res[:, 0]), torch.from_numpy(res[:, 1])
+    status = torch.full((B,), SOLVED, dtype=torch.long)
+    violated = torch.zeros(B, m, dtype=torch.bool)
+    rho = torch.zeros(B, dtype=G.dtype)
+    polished = torch.ones(B, dtype=torch.bool)
+    if not certified.all():
+        idx = torch.from_numpy(~certified).nonzero().squeeze(-1)
+        sub = _solve_interior_point(QP.trusted(Q[idx], q[idx], G[idx], h[idx]), opt)
+        zt, lamt = zt.index_copy(0, idx, sub.z), lamt.index_copy(0, idx, sub.info.duals)
+        active = active.index_copy(0, idx, sub.binding)
+        iters = iters.index_add(0, idx, sub.info.iterations)
+        status = status.index_copy(0, idx, sub.info.status)
+        violated = violated.index_copy(0, idx, sub.violated)
+        rho = rho.index_copy(0, idx, sub.rho)
+        polished = polished.index_copy(0, idx, sub.info.polished)
+        primal = primal.index_copy(0, idx, sub.info.primal_residual)
+        dual = dual.index_copy(0, idx, sub.info.dual_residual)
+    info = QPInfo(status=status, iterations=iters, primal_residual=primal,
+                  dual_residual=dual, active=active, duals=lamt, eq_duals=None,
+                  polished=polished)
+    return NativeSolution(zt, info, qp, active, None, violated, rho,
+                          opt.resolved_delta(G.dtype), None, compiled=True, factors=factors)
+
+
+def _solve_interior_point(qp: QP, opt: NativeOptions) -> NativeSolution:
     Q, q, G, h, A, b = qp.Q, qp.q, qp.G, qp.h, qp.A, qp.b
     B, m, n = G.shape
     dtype, device = G.dtype, G.device
@@ -612,6 +698,8 @@ def implicit_backward(
     sol: NativeSolution, grad_z: Tensor, refine_steps: int
 ) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor | None, Tensor | None]:
     """Gradients w.r.t. (Q, q, G, h, A, b), all expanded to the batch (see module doc)."""
+    if sol.compiled:
+        return _compiled_backward(sol, grad_z, refine_steps)
     f = sol.factor
     out_dtype = grad_z.dtype
     grad_z = grad_z.to(f.K0.dtype)
@@ -641,3 +729,27 @@ def implicit_backward(
         db = w_eq
     grads = (dQ, dq, dG, dh, dA, db)
     return tuple(None if g is None else g.to(out_dtype) for g in grads)
+
+
+def _compiled_backward(
+    sol: NativeSolution, grad_z: Tensor, refine_steps: int
+) -> tuple[Tensor, Tensor, Tensor, Tensor, None, None]:
+    """:func:`implicit_backward` through the compiled adjoint kernel (same system)."""
+    from . import active_set
+
+    qp = sol.qp
+    B, m, n = qp.G.shape
+    dQ, dq = np.zeros((B, n, n)), np.zeros((B, n))
+    dG, dh = np.zeros((B, m, n)), np.zeros((B, m))
+    use = (sol.info.status != FAILED).numpy()
+    f = sol.factors
+    if f is None:
+        empty = np.zeros((B, n, n))
+        f = CompiledFactors(empty, empty, empty, np.zeros(B, dtype=np.int64),
+                            np.zeros((B, n), dtype=np.int64), np.zeros(B, dtype=np.bool_))
+    active_set.adjoint_batch(
+        _numpy(qp.Q), _numpy(qp.G), _numpy(sol.z), _numpy(sol.info.duals),
+        sol.binding.numpy(), sol.violated.numpy(), _numpy(sol.rho), use, f.valid, f.L, f.WA,
+        f.R, f.k, f.order, _numpy(grad_z), sol.delta, refine_steps, dQ, dq, dG, dh)
+    out = grad_z.dtype
+    return tuple(torch.from_numpy(g).to(out) for g in (dQ, dq, dG, dh)) + (None, None)

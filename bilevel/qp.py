@@ -23,7 +23,9 @@ def _check(name: str, x: Tensor, ndim: int) -> Tensor:
         )
     if not x.dtype.is_floating_point:
         raise TypeError(f"QP.{name} must be float32 or float64, got {x.dtype}")
-    if not bool(torch.isfinite(x).all()):
+    # One reduction first (a NaN/inf anywhere makes the sum non-finite); the elementwise
+    # test only runs when the sum overflowed or something is wrong.
+    if not bool(torch.isfinite(x.sum())) and not bool(torch.isfinite(x).all()):
         raise ValueError(f"QP.{name} contains NaN or inf (shape {tuple(x.shape)})")
     return x if x.ndim == ndim + 1 else x.unsqueeze(0)
 
@@ -150,7 +152,21 @@ class QP:
         def ex(x: Tensor | None) -> Tensor | None:
             return None if x is None else x.expand(B, *x.shape[1:])
 
-        return QP(ex(self.Q), ex(self.q), ex(self.G), ex(self.h), ex(self.A), ex(self.b))
+        return QP.trusted(ex(self.Q), ex(self.q), ex(self.G), ex(self.h), ex(self.A),
+                          ex(self.b))
+
+    @classmethod
+    def trusted(cls, Q: Tensor, q: Tensor, G: Tensor, h: Tensor, A: Tensor | None = None,
+                b: Tensor | None = None) -> QP:
+        """A QP from fields that already passed validation (batched, same dtype/device).
+
+        For library internals that re-wrap validated data (views, casts, subsets): skips
+        the checks, which cost a pass over the data each.
+        """
+        qp = object.__new__(cls)
+        for name, value in zip("QqGhAb", (Q, q, G, h, A, b)):
+            object.__setattr__(qp, name, value)
+        return qp
 
     def objective(self, z: Tensor) -> Tensor:
         """½zᵀQz + qᵀz per instance, (B,)."""

@@ -53,8 +53,9 @@ def _subset(qp: QP, idx: Tensor) -> QP:
 
 
 # ====================================================================== (a) gradcheck
+@pytest.mark.parametrize("method", ["auto", "interior_point"])
 @pytest.mark.parametrize("p", [0, 1])
-def test_gradcheck_all_fields(p):
+def test_gradcheck_all_fields(p, method):
     """z*(q, h, G, Q = MMᵀ + I, A, b) against central finite differences, float64.
 
     Q is parametrised through M so that every perturbation keeps it symmetric PD.
@@ -70,7 +71,7 @@ def test_gradcheck_all_fields(p):
     qp = _subset(cand, idx)
     inputs = [qp.q, qp.h, qp.G, M[idx]] + ([qp.A, qp.b] if p else [])
     inputs = tuple(x.detach().clone().requires_grad_(True) for x in inputs)
-    layer = QPLayer("native", "implicit")
+    layer = QPLayer("native", "implicit", method=method)
 
     def solve(q, h, G, M, A=None, b=None):
         z, info = layer(QP(M @ M.mT + eye, q, G, h, A, b))
@@ -92,6 +93,36 @@ def test_gradient_in_the_interior_is_the_unconstrained_one():
     expected = -torch.linalg.solve(qp.Q, w.unsqueeze(-1)).squeeze(-1)
     assert torch.allclose(gq, expected, atol=1e-12, rtol=1e-10)
     assert float(gh.abs().max()) == 0.0
+
+
+def test_backward_paths_agree():
+    """The compiled adjoint on the active-set kernel's factors, the compiled adjoint on
+    interior-point solutions, and the torch KKT backward give the same gradients —
+    including relaxed (infeasible) instances."""
+    qp = random_qp(120, 5, 24, seed=41, active_fraction=0.1).expanded()
+    G, h = qp.G.clone(), qp.h.clone()
+    G[:6, 1] = -G[:6, 0]
+    h[:6, :2] = -1.0
+    w = torch.randn(120, 5, generator=torch.Generator().manual_seed(2), dtype=torch.float64)
+
+    def grads(**options):
+        leaves = [x.clone().requires_grad_(True) for x in (qp.Q, qp.q, G, h)]
+        z, info = QPLayer(**options)(QP(*leaves))
+        (w * z).sum().backward()
+        return [z.detach()] + [x.grad for x in leaves], info
+
+    ref, info = grads(kernel="torch")
+    assert int((info.status == RELAXED).sum()) == 6
+    for options in ({}, {"method": "interior_point"}):
+        got, got_info = grads(**options)
+        # At over-determined vertices (more binding rows than variables, multipliers not
+        # unique) the two methods may pick different binding sets, i.e. different
+        # elements of the B-subdifferential; compare where the binding sets agree.
+        same = (got_info.active == info.active).all(-1) & (info.active.sum(-1) <= 5)
+        assert int(same.sum()) >= 110 and bool(same[:6].all())
+        for name, a, r in zip(("z", "dQ", "dq", "dG", "dh"), got, ref):
+            err = float((a - r)[same].abs().max() / (1.0 + r[same].abs().max()))
+            assert err <= 1e-7, (options, name, err)
 
 
 # ====================================================================== (b) broadcasting

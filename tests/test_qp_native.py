@@ -1,4 +1,8 @@
-"""The native QP backend against an independent reference (cvxpy + Clarabel)."""
+"""The native QP backend against an independent reference (cvxpy + Clarabel).
+
+Both native methods are checked: the default (compiled dual active set on CPU, handing
+what it cannot certify to the interior point) and the interior point alone.
+"""
 
 from __future__ import annotations
 
@@ -12,18 +16,29 @@ from tests.qp_cases import clarabel_solve, random_qp
 
 # (batch, n, m, p): the DQCT size first, then larger ones; 1200 instances in all.
 SIZES = [(600, 5, 24, 0), (200, 5, 30, 0), (200, 12, 40, 2), (200, 20, 60, 4)]
+METHODS = ["auto", "interior_point"]
+_REFERENCE: dict[tuple, np.ndarray] = {}
 
 
+def _reference(qp: QP, key: tuple) -> np.ndarray:
+    """Clarabel solutions of every instance, computed once per problem set."""
+    if key not in _REFERENCE:
+        sols = []
+        for i in range(qp.batch_size):
+            zr, _, status = clarabel_solve(qp, i)
+            assert status == "optimal"
+            sols.append(zr)
+        _REFERENCE[key] = np.stack(sols)
+    return _REFERENCE[key]
+
+
+@pytest.mark.parametrize("method", METHODS)
 @pytest.mark.parametrize("batch,n,m,p", SIZES)
-def test_matches_clarabel_instance_by_instance(batch, n, m, p):
+def test_matches_clarabel_instance_by_instance(batch, n, m, p, method):
     qp = random_qp(batch, n, m, p, seed=n * 100 + m, active_fraction=0.1)
-    z, info = QPLayer("native")(qp)
+    z, info = QPLayer("native", method=method)(qp)
     assert bool((info.status == SOLVED).all())
-    worst = 0.0
-    for i in range(batch):
-        zr, _, status = clarabel_solve(qp, i)
-        assert status == "optimal"
-        worst = max(worst, float(np.abs(zr - z[i].numpy()).max()))
+    worst = float(np.abs(_reference(qp, (batch, n, m, p)) - z.numpy()).max())
     assert worst <= 1e-8, worst
     assert float(info.primal_residual.max()) <= 1e-10
     # Stationarity is exact where the binding set is non-degenerate; at over-determined
@@ -36,13 +51,16 @@ def test_matches_clarabel_instance_by_instance(batch, n, m, p):
     assert float((info.duals * slack).abs().max()) <= 1e-8
 
 
-def test_heavily_degenerate_vertices():
+@pytest.mark.parametrize("method", METHODS)
+def test_heavily_degenerate_vertices(method):
     """A third of the rows pass through one vertex: multipliers are far from unique."""
     qp = random_qp(300, 5, 24, seed=11, active_fraction=0.3)
-    z, info = QPLayer("native")(qp)
+    z, info = QPLayer("native", method=method)(qp)
     assert bool((info.status == SOLVED).all())
-    worst = max(float(np.abs(clarabel_solve(qp, i)[0] - z[i].numpy()).max()) for i in range(300))
-    assert worst <= 1e-6, worst
+    worst = float(np.abs(_reference(qp, ("degenerate",)) - z.numpy()).max())
+    # The interior point's binding guess at these vertices limits it to ≈1e-6; the
+    # active-set method keeps a linearly independent working set and is exact.
+    assert worst <= (1e-6 if method == "interior_point" else 1e-8), worst
     assert float(info.primal_residual.max()) <= 1e-9
 
 
@@ -54,10 +72,11 @@ def _box_projection(y: torch.Tensor, lo: float, hi: float) -> QP:
     return QP.least_squares(eye, y, G, h)
 
 
-def test_weakly_active_and_degenerate_rows():
+@pytest.mark.parametrize("method", METHODS)
+def test_weakly_active_and_degenerate_rows(method):
     """Targets exactly on a face (tight with λ = 0), duplicated rows, over-determined vertex."""
     y = torch.tensor([[1.0, 0.2, -3.0], [1.0, 1.0, 1.0], [0.5, -1.0, 2.0]], dtype=torch.float64)
-    z, info = QPLayer()(_box_projection(y, -1.0, 1.0))
+    z, info = QPLayer(method=method)(_box_projection(y, -1.0, 1.0))
     assert torch.allclose(z, y.clamp(-1, 1), atol=1e-12, rtol=0)
     assert bool((info.status == SOLVED).all())
     # Duplicated and redundant rows: three constraints through the optimum in 2D.
@@ -65,7 +84,7 @@ def test_weakly_active_and_degenerate_rows():
     h = torch.tensor([0.0, 0.0, 0.0, 0.0], dtype=torch.float64)
     target = torch.tensor([[2.0, 3.0], [-1.0, 2.0], [1.0, -5.0]], dtype=torch.float64)
     qp = QP.least_squares(torch.eye(2, dtype=torch.float64), target, G, h)
-    z, info = QPLayer()(qp)
+    z, info = QPLayer(method=method)(qp)
     for i in range(3):
         zr, _, _ = clarabel_solve(qp, i)
         assert np.abs(zr - z[i].numpy()).max() <= 1e-8
@@ -83,7 +102,8 @@ def test_float32_is_accurate_to_single_precision():
     assert float((z32.double() - z64)[ok].abs().max()) <= 1e-4
 
 
-def test_infeasible_instances_are_relaxed_and_do_not_poison_the_batch():
+@pytest.mark.parametrize("method", METHODS)
+def test_infeasible_instances_are_relaxed_and_do_not_poison_the_batch(method):
     qp = random_qp(64, 5, 24, seed=7).expanded()
     G, h = qp.G.clone(), qp.h.clone()
     bad = torch.tensor([3, 10, 50])
@@ -92,8 +112,8 @@ def test_infeasible_instances_are_relaxed_and_do_not_poison_the_batch():
     h[bad, 0] = -1.0
     h[bad, 1] = -1.0
     broken = QP(qp.Q, qp.q, G, h)
-    z, info = QPLayer()(broken)
-    z_ok, _ = QPLayer()(qp)
+    z, info = QPLayer(method=method)(broken)
+    z_ok, _ = QPLayer(method=method)(qp)
     good = torch.ones(64, dtype=torch.bool)
     good[bad] = False
     assert bool((info.status[bad] == RELAXED).all())
@@ -102,7 +122,8 @@ def test_infeasible_instances_are_relaxed_and_do_not_poison_the_batch():
     # Untouched instances are exactly what they are alone.
     keep = good.nonzero().squeeze(-1)
     untouched = keep[~torch.isin(keep, bad)]
-    zi, _ = QPLayer()(QP(qp.Q[untouched], qp.q[untouched], G[untouched], h[untouched]))
+    zi, _ = QPLayer(method=method)(
+        QP(qp.Q[untouched], qp.q[untouched], G[untouched], h[untouched]))
     assert torch.allclose(zi, z[untouched], atol=1e-10, rtol=0)
     del z_ok
     # The relaxed point solves the elastic problem  min f(z) + rho * sum(max(0, Gz - h)).
@@ -157,7 +178,7 @@ def test_compiled_kernel_matches_the_torch_interior_point():
     h[:5, :2] = -1.0
     qp = QP(qp.Q, qp.q, G, h)
     zt, it = QPLayer(kernel="torch")(qp)
-    zn, inn = QPLayer(kernel="numba")(qp)
+    zn, inn = QPLayer(kernel="numba", method="interior_point")(qp)
     assert torch.equal(it.status, inn.status)
     assert bool((inn.status[:5] == RELAXED).all())
     assert float((zt - zn).abs().max()) <= 1e-9
@@ -167,3 +188,33 @@ def test_compiled_kernel_matches_the_torch_interior_point():
 def test_kernel_option_is_validated():
     with pytest.raises(ValueError, match="kernel"):
         QPLayer(kernel="cuda-magic")
+    with pytest.raises(ValueError, match="method"):
+        QPLayer(method="simplex")
+
+
+def test_active_set_certifies_feasible_instances_and_hands_off_the_rest():
+    """Feasible instances stay in the compiled active-set path (its factors are kept for
+    the backward pass); infeasible ones go to the interior point's elastic relaxation and
+    come back identical to what the interior point alone returns."""
+    from bilevel import kernels, native
+
+    if not kernels.AVAILABLE:
+        pytest.skip("numba not importable")
+    qp = random_qp(200, 5, 24, seed=31, active_fraction=0.1).expanded()
+    G, h = qp.G.clone(), qp.h.clone()
+    G[:7, 1] = -G[:7, 0]
+    h[:7, :2] = -1.0
+    qp = QP(qp.Q, qp.q, G, h)
+    sol = native.solve(qp, NativeOptions())
+    assert sol.compiled and sol.factors is not None
+    assert not sol.factors.valid[:7].any() and sol.factors.valid[7:].all()
+    assert bool((sol.info.status[:7] == RELAXED).all())
+    ipm = native.solve(qp, NativeOptions(method="interior_point"))
+    assert torch.equal(sol.info.status, ipm.info.status)
+    assert float((sol.z[:7] - ipm.z[:7]).abs().max()) == 0.0
+    assert float((sol.z - ipm.z).abs().max()) <= 1e-8
+    # The reported residuals are those of the returned points.
+    slack = (qp.G @ sol.z.unsqueeze(-1)).squeeze(-1) - qp.h
+    assert torch.allclose(sol.info.primal_residual[7:], slack[7:].clamp_min(0).amax(-1),
+                          atol=1e-14, rtol=0)
+    assert float(sol.info.dual_residual[7:].max()) <= 1e-12
