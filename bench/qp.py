@@ -4,7 +4,10 @@ Every method solves the same random instances (``tests.qp_cases.random_qp``: fea
 Q ≻ 0, some rows binding at the optimum) and back-propagates a random linear loss
 ``Σ w·z`` to all of (Q, q, G, h); one thread, float64. Peers:
 
-- ``native``: ``QPLayer("native", "implicit")`` (median of ``--repeats``);
+- ``native``: ``QPLayer("native", "implicit")`` (median of ``--repeats``): on CPU the
+  compiled dual active-set method and the compiled KKT adjoint;
+- ``native-ipm``: the same layer forced onto its interior point
+  (``method="interior_point"``), for reference;
 - ``cvxpylayers``: ``QPLayer("cvxpylayers")``, i.e. cvxpylayers' default diffcp path
   (diffcp's defaults: SCS for the cone program, LSQR for the derivative), with diffcp's
   thread pools set to one job. Slow, so by default it is skipped at N=4096; with ``--full`` batches
@@ -46,7 +49,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from bilevel import FAILED, QP, QPLayer  # noqa: E402
 from tests.qp_cases import random_qp  # noqa: E402
 
-PEERS = ("native", "cvxpylayers", "cvxpylayers+MOREAU", "moreau")
+PEERS = ("native", "native-ipm", "cvxpylayers", "cvxpylayers+MOREAU", "moreau")
 # diffcp runs a thread pool per batch unless told otherwise; one job = one thread.
 DIFFCP_ONE_THREAD = {"n_jobs_forward": 1, "n_jobs_backward": 1}
 
@@ -156,6 +159,7 @@ def run(args: argparse.Namespace) -> list[Row]:
                     skipped[name] = why
     steps = {
         "native": layer_step(QPLayer("native", "implicit")),
+        "native-ipm": layer_step(QPLayer("native", "implicit", method="interior_point")),
         "cvxpylayers": layer_step(QPLayer("cvxpylayers", solver_args=DIFFCP_ONE_THREAD)),
     }
     if "cvxpylayers+MOREAU" in peers:

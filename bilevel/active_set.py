@@ -41,7 +41,7 @@ STEP_CAP = 2
 NOT_PD = 3
 
 
-@njit(cache=True)
+@njit(cache=True, fastmath={"nsz", "arcp", "contract", "reassoc"})
 def _cholesky_strict(A, L, Li, n):
     """Lower Cholesky factor L of A (n×n) and its reciprocal diagonal Li; False if not PD."""
     for j in range(n):
@@ -60,7 +60,7 @@ def _cholesky_strict(A, L, Li, n):
     return True
 
 
-@njit(cache=True)
+@njit(cache=True, fastmath={"nsz", "arcp", "contract", "reassoc"})
 def _cholesky_ridge(A, L, Li, n):
     """Cholesky with a growing ridge where A is not numerically PD (never fails)."""
     scale = 1.0
@@ -82,7 +82,7 @@ def _cholesky_ridge(A, L, Li, n):
         Li[i] = 1.0
 
 
-@njit(cache=True)
+@njit(cache=True, fastmath={"nsz", "arcp", "contract", "reassoc"})
 def _forward(L, Li, b, x, n):
     """x = L⁻¹ b (L lower triangular, Li its reciprocal diagonal)."""
     for i in range(n):
@@ -92,7 +92,7 @@ def _forward(L, Li, b, x, n):
         x[i] = t * Li[i]
 
 
-@njit(cache=True)
+@njit(cache=True, fastmath={"nsz", "arcp", "contract", "reassoc"})
 def _backward(L, Li, b, x, n):
     """x = L⁻ᵀ b."""
     for i in range(n - 1, -1, -1):
@@ -102,7 +102,7 @@ def _backward(L, Li, b, x, n):
         x[i] = t * Li[i]
 
 
-@njit(cache=True)
+@njit(cache=True, fastmath={"nsz", "arcp", "contract", "reassoc"})
 def _gram(WA, k, n, shift, M):
     """M = W_A W_Aᵀ + shift·I for the first k (compact) rows of WA."""
     for a in range(k):
@@ -115,7 +115,7 @@ def _gram(WA, k, n, shift, M):
         M[a, a] += shift
 
 
-@njit(cache=True)
+@njit(cache=True, fastmath={"nsz", "arcp", "contract", "reassoc"})
 def _abs_dot(g, z, n):
     """Σ |g_i z_i|: the rounding scale of g·z."""
     acc = 0.0
@@ -124,7 +124,7 @@ def _abs_dot(g, z, n):
     return acc
 
 
-@njit(cache=True)
+@njit(cache=True, fastmath={"nsz", "arcp", "contract", "reassoc"})
 def solve_batch(Q, q, G, h, feas_tol, max_steps, z_out, lam_out, active_out, steps_out,
                 status_out, res_out, L_out, WA_out, R_out, k_out, order_out):
     """Dual active-set solve of every instance; see the module docstring.
@@ -150,8 +150,6 @@ def solve_batch(Q, q, G, h, feas_tol, max_steps, z_out, lam_out, active_out, ste
     in_set = np.zeros(m, dtype=np.bool_)
     gnorm = np.empty(m)
     g1 = np.empty(m)
-    gz = np.empty(m)
-    Gt = np.empty((n, m))  # the instance's G, transposed for the row scan
     lam = np.zeros(m)
     act = np.zeros(n + 1, dtype=np.int64)
     R = np.zeros((n + 1, n + 1))  # chol of the working set's Gram matrix
@@ -161,28 +159,24 @@ def solve_batch(Q, q, G, h, feas_tol, max_steps, z_out, lam_out, active_out, ste
     t = np.empty(n + 1)
     y = np.empty(n + 1)
     r = np.empty(n + 1)
+    shared_q = Q.shape[0] == 1 and B > 1  # one Q for the batch: factorise it once
+    q_pd = True
+    if shared_q:
+        q_pd = _cholesky_strict(Q[0], L, Li, n)
     for b in range(B):
-        Qb, qb, Gb, hb = Q[b], q[b], G[b], h[b]
+        Qb = Q[0] if shared_q else Q[b]
+        qb, Gb, hb = q[b], G[b], h[b]
         for j in range(m):
             lam[j] = 0.0
             have_w[j] = False
             in_set[j] = False
+            gnorm[j] = -1.0  # row norms are computed when a row is first violated
         steps = 0
         status = CERTIFIED
         k = 0
-        if not _cholesky_strict(Qb, L, Li, n):
+        if not (q_pd if shared_q else _cholesky_strict(Qb, L, Li, n)):
             status = NOT_PD
         else:
-            for j in range(m):
-                s2 = 0.0
-                s1 = 0.0
-                for i in range(n):
-                    g = Gb[j, i]
-                    Gt[i, j] = g
-                    s2 += g * g
-                    s1 += abs(g)
-                gnorm[j] = math.sqrt(s2)
-                g1[j] = s1
             for i in range(n):  # c = L⁻¹q, u = −c (the unconstrained minimiser)
                 acc = qb[i]
                 for e in range(i):
@@ -200,18 +194,21 @@ def solve_batch(Q, q, G, h, feas_tol, max_steps, z_out, lam_out, active_out, ste
                             acc -= L[e, i] * z[e]
                         z[i] = acc * Li[i]
                         zmax = max(zmax, abs(z[i]))
-                    for j in range(m):  # all row values at once (vectorises over rows)
-                        gz[j] = -hb[j]
-                    for i in range(n):
-                        zi = z[i]
-                        gti = Gt[i]
-                        for j in range(m):
-                            gz[j] += gti[j] * zi
                     best = 0.0
                     for j in range(m):
-                        viol = gz[j]
+                        viol = -hb[j]
+                        for i in range(n):
+                            viol += Gb[j, i] * z[i]
                         thr = feas_tol * (1.0 + abs(hb[j]))
                         if viol > thr and not in_set[j]:
+                            if gnorm[j] < 0.0:
+                                s2 = 0.0
+                                s1 = 0.0
+                                for i in range(n):
+                                    s2 += Gb[j, i] * Gb[j, i]
+                                    s1 += abs(Gb[j, i])
+                                gnorm[j] = math.sqrt(s2)
+                                g1[j] = s1
                             if viol > thr + feas_tol * g1[j] * zmax or viol > (
                                     thr + feas_tol * _abs_dot(Gb[j], z, n)):
                                 score = viol / gnorm[j] if gnorm[j] > 0.0 else math.inf
@@ -417,7 +414,7 @@ def solve_batch(Q, q, G, h, feas_tol, max_steps, z_out, lam_out, active_out, ste
                     R_out[b, a, e] = R[a, e] if e <= a else 0.0
 
 
-@njit(cache=True)
+@njit(cache=True, fastmath={"nsz", "arcp", "contract", "reassoc"})
 def _kkt_solve(L, Li, WA, k, n, R, Ri, r_top, r_bot, x_u, x_w, g_hat, t, tmp, v):
     """Solve ``[Q Cᵀ; C −δI] [x_u; x_w] = [r_top; r_bot]``: Q = LLᵀ, W_A = C L⁻ᵀ,
     R = chol(W_A W_Aᵀ + δI) (the range-space reduction of the module docstring)."""
@@ -437,7 +434,7 @@ def _kkt_solve(L, Li, WA, k, n, R, Ri, r_top, r_bot, x_u, x_w, g_hat, t, tmp, v)
     _backward(L, Li, v, x_u, n)
 
 
-@njit(cache=True)
+@njit(cache=True, fastmath={"nsz", "arcp", "contract", "reassoc"})
 def adjoint_batch(Q, G, z, lam, binding, violated, rho, use, factored, L_f, WA_f, R_f, k_f,
                   order_f, grad_z, delta, refine, dQ, dq, dG, dh):
     """Gradients of ``Σ grad_z · z*`` w.r.t. (Q, q, G, h) (outputs zero-initialised).

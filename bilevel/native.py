@@ -469,7 +469,9 @@ def _solve_active_set(qp: QP, opt: NativeOptions) -> NativeSolution:
     factors = CompiledFactors(np.empty((B, n, n)), np.empty((B, n, n)), np.empty((B, n, n)),
                               np.empty(B, dtype=np.int64), np.empty((B, n), dtype=np.int64),
                               np.empty(B, dtype=np.bool_))
-    active_set.solve_batch(_numpy(Q), _numpy(q), _numpy(G), _numpy(h), opt.active_set_tol,
+    # A Q shared by the batch (an expanded view) is passed once and factorised once.
+    Q_np = _numpy(Q[:1]) if B > 1 and Q.stride(0) == 0 else _numpy(Q)
+    active_set.solve_batch(Q_np, _numpy(q), _numpy(G), _numpy(h), opt.active_set_tol,
                            3 * (m + n), z, lam, act, steps, code, res, factors.L, factors.WA,
                            factors.R, factors.k, factors.order)
     certified = code == active_set.CERTIFIED

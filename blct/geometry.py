@@ -31,7 +31,9 @@ from torch import Tensor
 __all__ = [
     "box_corners",
     "boxes_overlap",
+    "any_overlap",
     "point_box_distance",
+    "point_box_signed_distance",
     "box_box_distance",
     "box_box_signed_distance",
     "ray_box_intersection",
@@ -123,6 +125,26 @@ def _sat(a: Tensor, b: Tensor) -> tuple[Tensor, Tensor, Tensor]:
     rb = torch.stack((hbx * cc + hby * ss, hbx * ss + hby * cc, hbx, hby), -1)
     overlap = ra + rb - proj.abs()
     return overlap, axes, proj
+
+
+def any_overlap(bodies: Tensor, walls: Tensor, wall_mask: Tensor,
+                compiled: bool | None = None) -> Tensor:
+    """Whether any of the ``(B, k, 5)`` bodies overlaps any valid ``(B, W, 5)`` wall, (B,).
+
+    :func:`boxes_overlap` over all pairs; on CPU the compiled kernel
+    (:func:`blct.kernels.any_overlap_batch`, see :func:`compiled_applies`).
+    """
+    if compiled_applies(compiled, bodies, walls):
+        import numpy as np
+
+        from . import kernels
+
+        out = np.empty(bodies.shape[0], dtype=np.bool_)
+        kernels.any_overlap_batch(_f64(bodies), _f64(walls), wall_mask.contiguous().numpy(),
+                                  out)
+        return torch.from_numpy(out)
+    hit = boxes_overlap(bodies[:, :, None], walls[:, None])
+    return (hit & wall_mask[:, None]).flatten(1).any(-1)
 
 
 def boxes_overlap(a: Tensor, b: Tensor, tol: float = 0.0) -> Tensor:
@@ -271,6 +293,11 @@ def _point_box_signed_distance(points: Tensor, boxes: Tensor) -> Tensor:
     return torch.where(outside, torch.hypot(rxs, rys), in_d)
 
 
+def point_box_signed_distance(points: Tensor, boxes: Tensor) -> Tensor:
+    """The signed distance of :func:`point_box_distance` alone (no witness, no normal)."""
+    return _point_box_signed_distance(points, boxes)
+
+
 def box_box_signed_distance(a: Tensor, b: Tensor) -> Tensor:
     """The signed distance of :func:`box_box_distance` without witnesses or normal.
 
@@ -330,16 +357,48 @@ def ray_box_intersection(
     return torch.where(hit, t, torch.full_like(t, max_range))
 
 
+def compiled_applies(compiled: bool | None, *tensors: Tensor) -> bool:
+    """Whether to run a compiled CPU kernel (:mod:`blct.kernels`) instead of torch.
+
+    ``compiled=None`` (auto): when numba is available, every tensor is on the CPU and none
+    needs a gradient; ``False`` forces torch; ``True`` requires the kernel.
+    """
+    from . import kernels
+
+    usable = kernels.AVAILABLE and all(
+        t.device.type == "cpu" and not t.requires_grad for t in tensors)
+    if compiled and not usable:
+        raise ValueError("compiled=True needs numba and CPU tensors without gradients")
+    return usable if compiled is None else bool(compiled)
+
+
+def _f64(x: Tensor):
+    return x.detach().to(torch.float64).contiguous().numpy()
+
+
 def cast_rays(
-    origins: Tensor, directions: Tensor, boxes: Tensor, box_mask: Tensor, max_range: float
+    origins: Tensor, directions: Tensor, boxes: Tensor, box_mask: Tensor, max_range: float,
+    compiled: bool | None = None,
 ) -> Tensor:
     """Lidar-like ranges ``(B, R)``: nearest hit over the valid boxes of each batch row.
 
     ``origins``/``directions`` are ``(B, R, 2)``, ``boxes`` ``(B, W, 5)`` and ``box_mask``
     ``(B, W)`` (True = box present), so maps with different wall counts can be padded to
     one shape. Masked boxes are ignored; a ray that hits nothing reads ``max_range``.
-    Extra leading dimensions in place of ``B`` also work.
+    Extra leading dimensions in place of ``B`` also work (torch path). ``compiled``: see
+    :func:`compiled_applies` (the kernel takes exactly ``(B, R, 2)`` rays).
     """
+    if origins.ndim == 3 and compiled_applies(compiled, origins, directions, boxes):
+        import numpy as np
+
+        from . import kernels
+
+        B, R = origins.shape[:2]
+        out = np.empty((B, R))
+        o, d = torch.broadcast_tensors(origins, directions)
+        kernels.cast_rays_batch(_f64(o), _f64(d), _f64(boxes),
+                                box_mask.contiguous().numpy(), float(max_range), out)
+        return torch.from_numpy(out).to(origins.dtype)
     t = ray_box_intersection(
         origins[..., :, None, :], directions[..., :, None, :], boxes[..., None, :, :], max_range
     )  # (B, R, W)

@@ -30,7 +30,12 @@ from torch import Tensor
 from bilevel import QP
 
 from .config import LowerParams, SimParams
-from .geometry import box_box_signed_distance, box_corners, point_box_distance
+from .geometry import (
+    box_box_signed_distance,
+    box_corners,
+    compiled_applies,
+    point_box_distance,
+)
 from .kinematics import SIGNS, robot_velocity_matrix, team_boxes, unit
 
 FAR = 1.0e6
@@ -73,16 +78,22 @@ def velocity_rows(state: Tensor, params: SimParams) -> tuple[Tensor, Tensor]:
 
 
 def collision_rows(
-    state: Tensor, walls: Tensor, wall_mask: Tensor, params: SimParams
+    state: Tensor, walls: Tensor, wall_mask: Tensor, params: SimParams,
+    compiled: bool | None = None,
 ) -> tuple[Tensor, Tensor, Tensor]:
     """Control-barrier rows for the nearest walls of each body.
 
     Returns G (N, R, 5), h (N, R) and the witnesses' signed distances d (N, R).
+    ``compiled``: the numba kernel (:func:`blct.kernels.collision_rows_batch`, same
+    formulas) on CPU tensors without gradients by default; see
+    :func:`blct.geometry.compiled_applies`.
     """
     team, low = params.team, params.lower
     K = min(low.walls_per_body, walls.shape[1])
     N = state.shape[0]
     bodies = team_boxes(state, team)  # (N, 3, 5)
+    if compiled_applies(compiled, state, walls):
+        return _collision_rows_compiled(state, bodies, walls, wall_mask, params, K)
     d_bw = box_box_signed_distance(bodies[:, :, None, :], walls[:, None, :, :])  # (N, 3, W)
     d_bw = torch.where(wall_mask[:, None, :], d_bw, torch.full_like(d_bw, FAR))
     d_near, idx = torch.topk(d_bw, K, dim=-1, largest=False)  # (N, 3, K)
@@ -133,6 +144,24 @@ def collision_rows(
     G = torch.where(ok[..., None], -coeff, torch.zeros_like(coeff)).reshape(N, -1, 5)
     h = torch.where(ok, rhs, torch.full_like(rhs, H_CAP)).reshape(N, -1)
     return G, h, torch.where(ok, d, torch.full_like(d, FAR)).reshape(N, -1)
+
+
+def _collision_rows_compiled(
+    state: Tensor, bodies: Tensor, walls: Tensor, wall_mask: Tensor, params: SimParams, K: int
+) -> tuple[Tensor, Tensor, Tensor]:
+    import numpy as np
+
+    from . import kernels
+
+    low = params.lower
+    N, R = state.shape[0], 3 * K * 3
+    G, h, d = np.zeros((N, R, 5)), np.full((N, R), H_CAP), np.full((N, R), FAR)
+    f64 = lambda x: x.detach().to(torch.float64).contiguous().numpy()  # noqa: E731
+    kernels.collision_rows_batch(
+        f64(bodies), f64(state[:, 2]), f64(walls), wall_mask.contiguous().numpy(), K,
+        0.5 * params.team.link_length, low.alpha, low.d_safe, params.dt, H_CAP, FAR, G, h, d)
+    t = lambda x: torch.from_numpy(x).to(state.dtype)  # noqa: E731
+    return t(G), t(h), t(d)
 
 
 def constraint_rows(

@@ -1,0 +1,274 @@
+"""Compiled CPU kernels (numba) for the simulator's per-step geometry.
+
+Why: every step the simulator casts 32 rays against every wall and builds the lower
+level's collision-barrier rows (signed distance of each body to each wall, the nearest
+walls' witnesses). In batched torch these are ≈1,000 elementwise operations on
+``(N, 3, W, 8)``-shaped intermediates, memory-bound and dominating the step at N ≤ 4096.
+Here each environment runs the *same formulas* as :mod:`blct.geometry` and
+:func:`blct.lower_level.collision_rows` in scalar float64 code with no intermediates.
+
+The torch implementations stay the reference (they are tested against shapely, and these
+kernels against them in ``tests/test_sim_kernels.py``) and run wherever these do not: on
+GPUs, when gradients are needed, or without numba. Ties (equal distances) are broken
+towards the lower index, like a stable sort.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from bilevel.kernels import AVAILABLE, njit
+
+__all__ = ["AVAILABLE", "cast_rays_batch", "collision_rows_batch", "any_overlap_batch"]
+
+FAST = {"nsz", "arcp", "contract"}
+
+
+@njit(cache=True, fastmath=FAST)
+def _frames(boxes, mask, out):
+    """Per box (cx, cy, cos, sin, hx, hy): the trigonometry done once per box."""
+    for i in range(boxes.shape[0]):
+        if mask is None or mask[i]:
+            out[i, 0] = boxes[i, 0]
+            out[i, 1] = boxes[i, 1]
+            out[i, 2] = math.cos(boxes[i, 2])
+            out[i, 3] = math.sin(boxes[i, 2])
+            out[i, 4] = boxes[i, 3]
+            out[i, 5] = boxes[i, 4]
+
+
+@njit(cache=True, fastmath=FAST)
+def _corner(f, i):
+    """Corner i of a box frame, CCW from local (+hx, +hy) (as ``geometry.box_corners``)."""
+    lx = f[4] if i == 0 or i == 3 else -f[4]
+    ly = f[5] if i < 2 else -f[5]
+    return f[0] + f[2] * lx - f[3] * ly, f[1] + f[3] * lx + f[2] * ly
+
+
+@njit(cache=True, fastmath=FAST)
+def _point_box_dist(px, py, f):
+    """Signed point-box distance alone (``geometry._point_box_signed_distance``)."""
+    dx, dy = px - f[0], py - f[1]
+    qx, qy = f[2] * dx + f[3] * dy, -f[3] * dx + f[2] * dy
+    rx = qx - max(min(qx, f[4]), -f[4])
+    ry = qy - max(min(qy, f[5]), -f[5])
+    if rx != 0.0 or ry != 0.0:
+        return math.hypot(rx, ry)
+    return max(abs(qx) - f[4], abs(qy) - f[5])
+
+
+@njit(cache=True, fastmath=FAST)
+def _point_box(px, py, f):
+    """Signed distance, closest boundary point and unit normal (box → point), world frame.
+
+    The same cases and tie-breaks as :func:`blct.geometry.point_box_distance`.
+    """
+    cx, cy, c, s, hx, hy = f[0], f[1], f[2], f[3], f[4], f[5]
+    dx, dy = px - cx, py - cy
+    qx, qy = c * dx + s * dy, -s * dx + c * dy
+    kx = max(min(qx, hx), -hx)
+    ky = max(min(qy, hy), -hy)
+    rx, ry = qx - kx, qy - ky
+    if rx != 0.0 or ry != 0.0:
+        d = math.hypot(rx, ry)
+        nlx, nly, clx, cly = rx / d, ry / d, kx, ky
+    else:
+        ex, ey = abs(qx) - hx, abs(qy) - hy
+        sx = 1.0 if qx >= 0.0 else -1.0
+        sy = 1.0 if qy >= 0.0 else -1.0
+        if ex >= ey:
+            d, nlx, nly, clx, cly = ex, sx, 0.0, sx * hx, qy
+        else:
+            d, nlx, nly, clx, cly = ey, 0.0, sy, qx, sy * hy
+    return (d, cx + c * clx - s * cly, cy + s * clx + c * cly,
+            c * nlx - s * nly, s * nlx + c * nly)
+
+
+@njit(cache=True, fastmath=FAST)
+def _sat_depth(a, b):
+    """Minimum projected overlap over the four face normals (> 0: penetrating)."""
+    ca, sa, cb, sb = a[2], a[3], b[2], b[3]
+    cc = abs(ca * cb + sa * sb)
+    ss = abs(sa * cb - ca * sb)
+    dx, dy = a[0] - b[0], a[1] - b[1]
+    hax, hay, hbx, hby = a[4], a[5], b[4], b[5]
+    o1 = hax + hbx * cc + hby * ss - abs(ca * dx + sa * dy)
+    o2 = hay + hbx * ss + hby * cc - abs(-sa * dx + ca * dy)
+    o3 = hax * cc + hay * ss + hbx - abs(cb * dx + sb * dy)
+    o4 = hax * ss + hay * cc + hby - abs(-sb * dx + cb * dy)
+    return min(min(o1, o2), min(o3, o4))
+
+
+@njit(cache=True, fastmath=FAST)
+def _separated_distance(a, b):
+    """Distance of two non-penetrating boxes: the least of the 8 vertex-edge distances."""
+    best = math.inf
+    for i in range(4):
+        px, py = _corner(a, i)
+        best = min(best, _point_box_dist(px, py, b))
+        px, py = _corner(b, i)
+        best = min(best, _point_box_dist(px, py, a))
+    return best
+
+
+@njit(cache=True, fastmath=FAST)
+def cast_rays_batch(origins, directions, walls, mask, max_range, out):
+    """:func:`blct.geometry.cast_rays` for ``(B, R, 2)`` rays and ``(B, W, 5)`` walls."""
+    B, R = origins.shape[0], origins.shape[1]
+    W = walls.shape[1]
+    tiny = math.sqrt(np.finfo(np.float64).tiny)
+    wf = np.empty((W, 6))
+    for b in range(B):
+        _frames(walls[b], mask[b], wf)
+        for r in range(R):
+            ox, oy = origins[b, r, 0], origins[b, r, 1]
+            dx, dy = directions[b, r, 0], directions[b, r, 1]
+            best = max_range
+            for w in range(W):
+                if not mask[b, w]:
+                    continue
+                f = wf[w]
+                c, s = f[2], f[3]
+                px, py = ox - f[0], oy - f[1]
+                lo, hi = -math.inf, math.inf
+                for axis in range(2):
+                    half = f[4 + axis]
+                    if axis == 0:
+                        qa, ua = c * px + s * py, c * dx + s * dy
+                    else:
+                        qa, ua = -s * px + c * py, -s * dx + c * dy
+                    if abs(ua) < tiny:
+                        if abs(qa) > half:
+                            lo, hi = math.inf, -math.inf
+                    else:
+                        t1, t2 = (-half - qa) / ua, (half - qa) / ua
+                        lo = max(lo, min(t1, t2))
+                        hi = min(hi, max(t1, t2))
+                t = max(lo, 0.0)
+                if lo <= hi and hi >= 0.0 and t <= max_range and t < best:
+                    best = t
+            out[b, r] = best
+
+
+@njit(cache=True, fastmath=FAST)
+def any_overlap_batch(bodies, walls, mask, out):
+    """Whether any body overlaps any valid wall (SAT depth > 0), per environment."""
+    B, nb, W = bodies.shape[0], bodies.shape[1], walls.shape[1]
+    bf = np.empty((nb, 6))
+    wf = np.empty((W, 6))
+    for b in range(B):
+        _frames(bodies[b], None, bf)
+        _frames(walls[b], mask[b], wf)
+        hit = False
+        for k in range(nb):
+            for w in range(W):
+                if mask[b, w] and _sat_depth(bf[k], wf[w]) > 0.0:
+                    hit = True
+                    break
+            if hit:
+                break
+        out[b] = hit
+
+
+@njit(cache=True, fastmath=FAST)
+def collision_rows_batch(bodies, theta, walls, mask, K, half_link, alpha, d_safe, dt, h_cap,
+                         far, G, h, dist):
+    """:func:`blct.lower_level.collision_rows` per environment.
+
+    ``bodies`` (B, 3, 5) payload then robots; outputs G (B, 3·K·3, 5), h and dist
+    (B, 3·K·3), pre-filled by the caller with 0, ``h_cap`` and ``far``.
+    """
+    B, W = bodies.shape[0], walls.shape[1]
+    d_bw = np.empty(W)
+    exact = np.empty(W, dtype=np.bool_)
+    chosen = np.empty(K, dtype=np.int64)
+    dc = np.empty(4)
+    ncx = np.empty(4)
+    ncy = np.empty(4)
+    bf = np.empty((3, 6))
+    wf = np.empty((W, 6))
+    for b in range(B):
+        c, s = math.cos(theta[b]), math.sin(theta[b])
+        _frames(bodies[b], None, bf)
+        _frames(walls[b], mask[b], wf)
+        for k in range(3):
+            body = bf[k]
+            # The SAT gap is the exact distance when penetrating and a lower bound on it
+            # when separated, so vertex-edge distances are computed only for walls whose
+            # bound could still place them among the K nearest.
+            for w in range(W):
+                if mask[b, w]:
+                    depth = _sat_depth(body, wf[w])
+                    d_bw[w] = -depth
+                    exact[w] = depth > 0.0
+                else:
+                    d_bw[w] = far
+                    exact[w] = True
+            # The K nearest walls, ascending (ties: lower index first).
+            for kk in range(K):
+                while True:
+                    best, arg = math.inf, -1
+                    for w in range(W):
+                        taken = False
+                        for e in range(kk):
+                            if chosen[e] == w:
+                                taken = True
+                        if not taken and d_bw[w] < best:
+                            best, arg = d_bw[w], w
+                    if arg < 0 or exact[arg]:
+                        break
+                    d_bw[arg] = _separated_distance(body, wf[arg])
+                    exact[arg] = True
+                chosen[kk] = arg
+            for kk in range(K):
+                w = chosen[kk]
+                if w < 0 or not d_bw[w] < far / 2:
+                    continue
+                wall = wf[w]
+                # (a) the two body corners closest to the wall.
+                for i in range(4):
+                    px, py = _corner(body, i)
+                    dc[i], _, _, ncx[i], ncy[i] = _point_box(px, py, wall)
+                first, second = -1, -1
+                for i in range(4):
+                    if first < 0 or dc[i] < dc[first]:
+                        second, first = first, i
+                    elif second < 0 or dc[i] < dc[second]:
+                        second = i
+                row = (k * K + kk) * 3
+                for j in range(2):
+                    i = first if j == 0 else second
+                    px, py = _corner(body, i)
+                    _write_row(G, h, dist, b, row + j, k, dc[i], px, py, ncx[i], ncy[i],
+                               body, c, s, half_link, alpha, d_safe, dt, h_cap)
+                # (b) the wall corner closest to the body, with its closest point on it.
+                best_d, bx, by, bnx, bny = math.inf, 0.0, 0.0, 0.0, 0.0
+                for i in range(4):
+                    px, py = _corner(wall, i)
+                    d, clx, cly, nx, ny = _point_box(px, py, body)
+                    if d < best_d:
+                        best_d, bx, by, bnx, bny = d, clx, cly, nx, ny
+                _write_row(G, h, dist, b, row + 2, k, best_d, bx, by, -bnx, -bny,
+                           body, c, s, half_link, alpha, d_safe, dt, h_cap)
+
+
+@njit(cache=True, fastmath=FAST)
+def _write_row(G, h, dist, b, row, k, d, px, py, nx, ny, body, c, s, half_link, alpha,
+               d_safe, dt, h_cap):
+    """One barrier row ``−coeff·z ≤ min(α(d − d_safe)/Δt, h_cap)`` in the payload frame."""
+    npx, npy = c * nx + s * ny, -s * nx + c * ny
+    wx, wy = px - body[0], py - body[1]
+    rx, ry = c * wx + s * wy, -s * wx + c * wy
+    spin = -npx * ry + npy * rx
+    G[b, row, 0] = -npx
+    G[b, row, 1] = -npy
+    if k == 0:
+        G[b, row, 2] = -spin
+    else:
+        sign = 1.0 if k == 1 else -1.0
+        G[b, row, 2] = -npy * sign * half_link
+        G[b, row, 2 + k] = -spin
+    h[b, row] = min(alpha * (d - d_safe) / dt, h_cap)
+    dist[b, row] = d

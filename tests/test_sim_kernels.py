@@ -1,0 +1,145 @@
+"""The compiled simulator kernels (blct.kernels) against the torch geometry they mirror.
+
+The torch functions are the reference (tests/test_geometry.py checks them against
+shapely); here the numba versions must give the same rays, collision rows and overlap
+flags on states from random rollouts of all three scenarios, near walls included.
+"""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from blct import kernels, scenarios
+from blct.config import SimParams
+from blct.geometry import any_overlap, cast_rays
+from blct.kinematics import team_boxes
+from blct.lower_level import collision_rows
+from blct.sim import DQCTSim
+
+pytestmark = pytest.mark.skipif(not kernels.AVAILABLE, reason="numba not importable")
+
+
+def _states(scenario: str, dtype: torch.dtype, steps: int = 25, n: int = 96):
+    """States of a random rollout (the simulator saturates the commands), walls, masks."""
+    pool = scenarios.stack(scenarios.training_pool(scenario, 8))
+    sim = DQCTSim(pool, n, SimParams(), seed=3, dtype=dtype)
+    sim.reset(seed=3)
+    g = torch.Generator().manual_seed(5)
+    out = []
+    for _ in range(steps):
+        walls, mask = sim.walls()
+        out.append((sim.state.clone(), walls.clone(), mask.clone()))
+        sim.step(torch.randn(n, 5, generator=g).to(dtype) * 2 * sim.action_scale)
+    return sim, out
+
+
+def _row_key(G: torch.Tensor, h: torch.Tensor, d: torch.Tensor) -> torch.Tensor:
+    """Rows as sortable records: exactly tied witnesses may come in either order."""
+    return torch.cat([d[..., None], h[..., None], G], -1)
+
+
+def _matched_error(a: torch.Tensor, r: torch.Tensor, N: int, K: int) -> torch.Tensor:
+    """Relative row error, allowing exactly tied witnesses to come in either order: the two
+    corner rows of a (body, wall) group, and the K wall groups of a body (equidistant
+    walls, e.g. a team centred in a straight corridor)."""
+    a, r = a.reshape(N, 3, K, 3, 7), r.reshape(N, 3, K, 3, 7)
+    scale = 1.0 + r.abs()
+
+    def group_err(x: torch.Tensor, y: torch.Tensor, s: torch.Tensor) -> torch.Tensor:
+        e = ((x - y).abs() / s).amax(-1)  # (..., 3)
+        swapped = ((x[..., [1, 0, 2], :] - y).abs() / s).amax(-1)
+        return torch.minimum(e.amax(-1), swapped.amax(-1))
+
+    direct = group_err(a, r, scale).amax(-1)
+    if K == 2:
+        flipped = group_err(a.flip(2), r, scale).amax(-1)
+        direct = torch.minimum(direct, flipped)
+    return direct
+
+
+@pytest.mark.parametrize("scenario", ["left", "forward", "right"])
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+def test_collision_rows_match_the_torch_builder(scenario, dtype):
+    sim, states = _states(scenario, dtype)
+    tol = 1e-9 if dtype == torch.float64 else 5e-6
+    near = 0
+    for state, walls, mask in states:
+        # The kernel computes in float64 whatever the input; the reference does too, so
+        # float32 near-ties (which wall is second nearest) are decided the same way.
+        ref = collision_rows(state.double(), walls.double(), mask, sim.params, compiled=False)
+        got = collision_rows(state, walls, mask, sim.params, compiled=True)
+        for a, r in zip(got, ref):
+            assert a.shape == r.shape and a.dtype == dtype
+        ref = tuple(x.to(dtype) for x in ref)
+        near += int((ref[2] < 0.3).sum())
+        K = sim.params.lower.walls_per_body
+        err = _matched_error(_row_key(*got), _row_key(*ref), state.shape[0], K)
+        assert float(err.max()) <= tol, float(err.max())
+    assert near > 50  # the rollouts do come close to walls
+
+
+@pytest.mark.parametrize("scenario", ["left", "forward"])
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+def test_rays_match_the_torch_caster(scenario, dtype):
+    sim, states = _states(scenario, dtype, steps=10)
+    tol = 1e-10 if dtype == torch.float64 else 1e-6
+    hits = 0
+    for state, walls, mask in states:
+        bodies = team_boxes(state, sim.params.team)
+        body = sim.ray_dirs[:, 0].long()
+        origin = bodies[:, body, :2]
+        angle = bodies[:, body, 2] + sim.ray_dirs[:, 1]
+        dirs = torch.stack([torch.cos(angle), torch.sin(angle)], -1)
+        r = sim.params.ray_range
+        ref = cast_rays(origin.double(), dirs.double(), walls.double(), mask, r,
+                        compiled=False).to(dtype)
+        got = cast_rays(origin, dirs, walls, mask, r, compiled=True)
+        assert got.dtype == ref.dtype
+        assert float((got - ref).abs().max()) <= tol * r
+        hits += int((ref < r).sum())
+    assert hits > 1000
+
+
+def test_rays_edge_cases_axis_parallel_inside_and_masked():
+    walls = torch.tensor([[[0.0, 0.0, 0.0, 1.0, 1.0], [5.0, 0.0, 0.0, 1.0, 1.0]]],
+                         dtype=torch.float64)
+    mask = torch.tensor([[True, False]])
+    origins = torch.tensor([[[-3.0, 0.0], [0.0, 0.0], [-3.0, 1.0], [-3.0, 1.5], [3.0, 0.0]]],
+                           dtype=torch.float64)
+    dirs = torch.tensor([[[1.0, 0.0], [1.0, 0.0], [1.0, 0.0], [1.0, 0.0], [1.0, 0.0]]],
+                        dtype=torch.float64)
+    ref = cast_rays(origins, dirs, walls, mask, 10.0, compiled=False)
+    got = cast_rays(origins, dirs, walls, mask, 10.0, compiled=True)
+    assert torch.equal(got, ref)
+    # Hit at 2, inside → 0, grazing the edge → 2, parallel above → miss, masked → miss.
+    assert got.tolist() == [[2.0, 0.0, 2.0, 10.0, 10.0]]
+
+
+def test_overlap_kernel_matches_sat():
+    """Random poses of the team around random walls, many of them overlapping."""
+    g = torch.Generator().manual_seed(8)
+    B, W = 4000, 3
+    bodies = torch.cat([torch.rand(B, 3, 2, generator=g) * 4 - 2,
+                        torch.rand(B, 3, 1, generator=g) * 6.3,
+                        torch.rand(B, 3, 2, generator=g) * 0.5 + 0.05], -1).double()
+    walls = torch.cat([torch.rand(B, W, 2, generator=g) * 4 - 2,
+                       torch.rand(B, W, 1, generator=g) * 6.3,
+                       torch.rand(B, W, 2, generator=g) * 1.0 + 0.05], -1).double()
+    mask = torch.rand(B, W, generator=g) < 0.7
+    ref = any_overlap(bodies, walls, mask, compiled=False)
+    got = any_overlap(bodies, walls, mask, compiled=True)
+    assert torch.equal(got, ref)
+    assert 0.2 < float(ref.double().mean()) < 0.9
+
+
+def test_compiled_flag_is_validated():
+    state = torch.zeros(2, 5, dtype=torch.float64, requires_grad=True)
+    walls = torch.zeros(2, 1, 5, dtype=torch.float64)
+    mask = torch.ones(2, 1, dtype=torch.bool)
+    with pytest.raises(ValueError, match="compiled=True"):
+        collision_rows(state, walls, mask, SimParams(), compiled=True)
+    # Gradients flow through the torch path that auto-selection picks instead.
+    walls = torch.tensor([[[0.0, 1.0, 0.0, 2.0, 0.1]]] * 2, dtype=torch.float64)
+    G, h, d = collision_rows(state, walls, mask, SimParams())
+    assert d.requires_grad
