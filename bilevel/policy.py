@@ -2,8 +2,10 @@
 
 The upper network gives μ(s). A *lower level* — any callable ``lower(y, context) -> QP``
 — builds the QP whose solution z*(y) is the executed action; a :class:`~bilevel.QPLayer`
-solves it. Where the Gaussian sits, and how ∂/∂φ crosses the lower level, is the
-gradient mode (DESIGN §3):
+solves it. Any other *layer* callable as ``z, info = layer(problem)`` with a ``gradient``
+attribute works the same way, e.g. :class:`~bilevel.NLSLayer` with a builder returning a
+:class:`~bilevel.NLSProblem` (a nonlinear lower level). Where the Gaussian sits, and how
+∂/∂φ crosses the lower level, is the gradient mode (DESIGN §3):
 
 =====================  ======================  ===========  ==============================
 mode                   distribution            executed     ∂ log π / ∂φ through z*
@@ -30,12 +32,11 @@ from torch.distributions import Normal
 
 from .info import QPInfo
 from .layer import QPLayer
-from .qp import QP
 
 Mode = Literal["none", "detached", "straight_through", "implicit"]
 MODES = ("none", "detached", "straight_through", "implicit")
 Context = Tensor | Mapping[str, Tensor] | None
-LowerLevel = Callable[[Tensor, Any], QP]
+LowerLevel = Callable[[Tensor, Any], Any]  # -> QP for a QPLayer, NLSProblem for an NLSLayer
 
 
 def mlp(sizes: Sequence[int], activation: type[nn.Module] = nn.Tanh, out_gain: float = 1.0):
@@ -80,10 +81,12 @@ class BilevelPolicy(nn.Module):
     Args:
         obs_dim: observation size.
         act_dim: size of the command (the QP's variable).
-        lower: builder ``lower(y, context) -> QP`` of the lower level; required unless
-            ``mode == "none"``.
+        lower: builder ``lower(y, context) -> QP`` of the lower level (or of the problem
+            type ``layer`` solves); required unless ``mode == "none"``.
         mode: gradient mode, see the module docstring.
-        layer: the :class:`QPLayer` solving the lower level (default native, implicit).
+        layer: the layer solving the lower level (default ``QPLayer("native",
+            "implicit")``); any callable ``z, info = layer(problem)`` with a ``gradient``
+            attribute, ``"detached"`` meaning it does not differentiate.
         hidden: hidden sizes of the actor and the critic.
         init_log_std: initial log standard deviation (state independent, learned).
         action_scale: per-dimension scale of the actor's output (μ = scale · net(s)), so
@@ -96,7 +99,7 @@ class BilevelPolicy(nn.Module):
         act_dim: int,
         lower: LowerLevel | None = None,
         mode: Mode = "implicit",
-        layer: QPLayer | None = None,
+        layer: QPLayer | Any | None = None,
         hidden: Sequence[int] = (64, 64),
         init_log_std: float = -0.5,
         action_scale: Tensor | Sequence[float] | float = 1.0,
@@ -108,8 +111,11 @@ class BilevelPolicy(nn.Module):
         if mode != "none" and lower is None:
             raise ValueError(f"mode {mode!r} needs a lower level (lower=...)")
         layer = layer if layer is not None else QPLayer("native", "implicit")
-        if mode == "implicit" and layer.gradient != "implicit":
-            raise ValueError("mode 'implicit' needs a QPLayer with gradient='implicit'")
+        if mode == "implicit" and getattr(layer, "gradient", "detached") == "detached":
+            raise ValueError(
+                "mode 'implicit' needs a layer that differentiates: QPLayer with "
+                "gradient='implicit' (or NLSLayer with 'implicit' / 'unrolled' / 'truncated')"
+            )
         self.mode = mode
         self.lower = lower
         self.layer = layer

@@ -78,13 +78,17 @@ def evaluate(
     instances: list[scenarios.Layout] | None = None,
     record: bool = False,
     device: str = "cpu",
+    context: str = "qp",
 ) -> EvalResult:
-    """Run one episode per test instance (all in one batch) and collect the metrics."""
+    """Run one episode per test instance (all in one batch) and collect the metrics.
+
+    ``context`` is the lower level the controller expects (``DQCTSim(context=...)``).
+    """
     layouts = instances if instances is not None else scenarios.test_set(scenario)
     pool = scenarios.stack(layouts)
     params = params or SimParams()
     I = len(layouts)
-    sim = DQCTSim(pool, I, params, fixed_assignment=True, device=device)
+    sim = DQCTSim(pool, I, params, fixed_assignment=True, device=device, context=context)
     obs, context = sim.reset(seed=0)
     finished = torch.zeros(I, dtype=torch.bool)
     out = {k: np.zeros(I) for k in ("success", "collision", "timeout", "execution_time",

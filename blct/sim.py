@@ -34,6 +34,8 @@ from .kinematics import (
 from .lower_level import constraint_rows
 from .scenarios import LayoutBatch
 
+CONTEXTS = ("qp", "nls")
+
 
 class DQCTSim:
     """Batched dual-quadruped transport (see the module docstring).
@@ -46,6 +48,9 @@ class DQCTSim:
         fixed_assignment: environment i always runs instance ``i % len(pool)`` (for
             evaluation on a fixed test set) instead of random draws.
         device / dtype: where and in what precision to simulate.
+        context: which lower level the context is for: ``"qp"`` (the QP's constraint rows,
+            :func:`blct.lower_level.constraint_rows`) or ``"nls"`` (velocity rows, state
+            and nearest walls, :func:`blct.lower_level_nls.nls_context`).
     """
 
     metadata_fps = 10
@@ -59,9 +64,13 @@ class DQCTSim:
         fixed_assignment: bool = False,
         device: str | torch.device = "cpu",
         dtype: torch.dtype = torch.float32,
+        context: str = "qp",
     ) -> None:
         if not isinstance(num_envs, int) or num_envs < 1:
             raise ValueError(f"num_envs must be a positive int, got {num_envs!r}")
+        if context not in CONTEXTS:
+            raise ValueError(f"unknown context {context!r}; choose one of {CONTEXTS}")
+        self.context_kind = context
         self.params = params or SimParams()
         self.device = torch.device(device)
         self.dtype = dtype
@@ -126,8 +135,12 @@ class DQCTSim:
         return self.pool.geodesic(index, points)
 
     def context(self) -> dict[str, Tensor]:
-        """The lower level's constraint rows at the current state."""
+        """The lower level's context at the current state (its constraint rows)."""
         walls, mask = self.walls()
+        if self.context_kind == "nls":
+            from .lower_level_nls import nls_context
+
+            return nls_context(self.state, walls, mask, self.params)
         return constraint_rows(self.state, walls, mask, self.params)
 
     def bodies(self) -> Tensor:

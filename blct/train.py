@@ -18,7 +18,7 @@ from typing import Any
 import torch
 from tqdm import tqdm
 
-from bilevel import BilevelPolicy, QPLayer
+from bilevel import BilevelPolicy, NLSLayer, QPLayer
 from bilevel.ppo import PPO, PPOConfig
 
 from . import scenarios
@@ -53,14 +53,39 @@ def policy_mode(lower: dict[str, Any]) -> str:
     return gradient
 
 
+def lower_context(lower: dict[str, Any]) -> str:
+    """The simulator context (``DQCTSim(context=...)``) a ``lower`` config needs."""
+    return "nls" if lower["name"] == "nls" else "qp"
+
+
+def build_lower(lower: dict[str, Any], params: SimParams, device: Any = "cpu") -> tuple[Any, Any]:
+    """``(builder, layer)`` of the lower level a ``lower`` config asks for.
+
+    ``lower=qp``: :class:`DQCTLowerLevel` + :class:`bilevel.QPLayer`; ``lower=nls``:
+    :class:`~blct.lower_level_nls.DQCTNLSLowerLevel` + :class:`bilevel.NLSLayer` (theseus,
+    an optional extra: a clear ImportError without it), its gradient ``lower.backward``
+    in mode ``implicit``.
+    """
+    mode = policy_mode(lower)
+    if lower["name"] == "nls":
+        from .lower_level_nls import DQCTNLSLowerLevel
+
+        gradient = lower.get("backward", "implicit") if mode == "implicit" else "detached"
+        layer = NLSLayer(gradient=gradient, **dict(lower.get("solver") or {}))
+        return DQCTNLSLowerLevel(params, alpha=float(lower.get("alpha", 1.0)),
+                                 device=device), layer
+    gradient = "implicit" if mode == "implicit" else "detached"
+    layer = QPLayer(lower.get("backend", "native"), gradient)
+    return (None if mode == "none" else DQCTLowerLevel(params, device=device)), layer
+
+
 def build_policy(cfg: dict[str, Any], sim: DQCTSim) -> BilevelPolicy:
     lower, train = cfg["lower"], cfg["train"]
     mode = policy_mode(lower)
-    builder = None if mode == "none" else DQCTLowerLevel(sim.params, device=sim.device)
-    gradient = "implicit" if mode == "implicit" else "detached"
+    builder, layer = build_lower(lower, sim.params, sim.device)
     policy = BilevelPolicy(
         sim.obs_dim, sim.act_dim, builder, mode=mode,
-        layer=QPLayer(lower.get("backend", "native"), gradient),
+        layer=layer,
         hidden=tuple(train["hidden"]), init_log_std=train["init_log_std"],
         action_scale=sim.action_scale.cpu(),
     )
@@ -82,7 +107,7 @@ def make_training_sim(cfg: dict[str, Any]) -> DQCTSim:
         scenarios.training_pool(scen["name"], int(scen["pool_size"]), seed=int(cfg["seed"]))
     )
     return DQCTSim(pool, int(cfg["train"]["num_envs"]), sim_params(cfg), seed=int(cfg["seed"]),
-                   device=cfg.get("device", "cpu"))
+                   device=cfg.get("device", "cpu"), context=lower_context(cfg["lower"]))
 
 
 # ---------------------------------------------------------------------- checkpoints
@@ -164,7 +189,8 @@ def train(cfg: dict[str, Any], run_dir: Path) -> PPO:
             # Held-out validation maps (a training-generator stream, not the test set)
             # choose the best checkpoint: training success is too noisy for that.
             val = evaluate(policy_controller(ppo), cfg["scenario"]["name"], ppo.env.params,
-                           instances=validation, device=cfg.get("device", "cpu")).summary()
+                           instances=validation, device=cfg.get("device", "cpu"),
+                           context=lower_context(cfg["lower"])).summary()
             stats["val/success_rate"] = val["success_rate"]
             stats["val/execution_time_s"] = val["execution_time_s"]
             key = (val["success_rate"], -val["execution_time_s"]
@@ -264,10 +290,11 @@ def evaluation_ppo(cfg: dict[str, Any], blob: dict[str, Any]) -> PPO:
     return ppo
 
 
-def make_eval_sim(cfg: dict[str, Any], n: int) -> DQCTSim:
+def make_eval_sim(cfg: dict[str, Any], n: int, context: str | None = None) -> DQCTSim:
     layouts = scenarios.test_set(cfg["scenario"]["name"])[:n]
     return DQCTSim(scenarios.stack(layouts), n, sim_params(cfg), fixed_assignment=True,
-                   device=cfg.get("device", "cpu"))
+                   device=cfg.get("device", "cpu"),
+                   context=context or lower_context(cfg["lower"]))
 
 
 def run_evaluation(ppo: PPO, cfg: dict[str, Any], run_dir: Path) -> dict[str, Any]:
@@ -275,8 +302,11 @@ def run_evaluation(ppo: PPO, cfg: dict[str, Any], run_dir: Path) -> dict[str, An
     name = cfg["scenario"]["name"]
     k = (cfg.get("eval") or {}).get("instances")
     layouts = scenarios.test_set(name)[: int(k)] if k else None
+    # the context the policy's lower level needs (a checkpoint's, in mode=eval)
+    context = getattr(ppo.env, "context_kind", lower_context(cfg["lower"]))
     result: EvalResult = evaluate(policy_controller(ppo), name, sim_params(cfg),
-                                  instances=layouts, device=cfg.get("device", "cpu"))
+                                  instances=layouts, device=cfg.get("device", "cpu"),
+                                  context=context)
     summary = {"scenario": cfg["scenario"]["name"],
                "lower": policy_mode(cfg["lower"]), **result.summary()}
     summary["per_instance"] = {
@@ -289,13 +319,13 @@ def run_evaluation(ppo: PPO, cfg: dict[str, Any], run_dir: Path) -> dict[str, An
     }
     (run_dir / "eval.json").write_text(json.dumps(summary, indent=2))
     if cfg.get("eval", {}).get("gif", True):
-        write_test_gif(ppo, cfg, run_dir / "episode.gif")
+        write_test_gif(ppo, cfg, run_dir / "episode.gif", context)
     torch.set_num_threads(int(cfg.get("threads", 2)))
     return summary
 
 
-def write_test_gif(ppo: PPO, cfg: dict[str, Any], path: Path) -> None:
+def write_test_gif(ppo: PPO, cfg: dict[str, Any], path: Path, context: str | None = None) -> None:
     """Roll out the policy on test instance 0 and write the frames to a GIF."""
     from .render import write_episode_gif
 
-    write_episode_gif(make_eval_sim(cfg, 1), policy_controller(ppo), path, seed=0)
+    write_episode_gif(make_eval_sim(cfg, 1, context), policy_controller(ppo), path, seed=0)

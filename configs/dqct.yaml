@@ -2,6 +2,7 @@
 #   python examples/dqct.py +scenario=left                       # BLCT (QP lower level)
 #   python examples/dqct.py +scenario=left lower.gradient=implicit
 #   python examples/dqct.py +scenario=left lower=none            # plain-RL baseline
+#   python examples/dqct.py +scenario=left lower=nls             # NLS lower level (theseus extra)
 #   python examples/dqct.py +scenario=left mode=eval checkpoint=runs/.../checkpoints/best.pt
 defaults:
   - lower: qp

@@ -3,6 +3,7 @@
     python examples/dqct.py +scenario=left
     python examples/dqct.py +scenario=left lower.gradient=implicit     # ablation
     python examples/dqct.py +scenario=left lower=none                  # plain RL
+    python examples/dqct.py +scenario=left lower=nls                   # NLS lower level (theseus)
     python examples/dqct.py +scenario=left resume=runs/left/qp-detached/<time>
     python examples/dqct.py +scenario=left mode=eval checkpoint=<run>/checkpoints/best.pt
 
@@ -22,6 +23,7 @@ from omegaconf import DictConfig, OmegaConf
 from blct import scenarios
 from blct.train import (
     CheckpointError,
+    build_lower,
     evaluation_ppo,
     load_checkpoint,
     policy_mode,
@@ -45,8 +47,8 @@ def main(cfg: DictConfig) -> None:
     try:  # bad values fail here, before any work, with the valid choices listed
         scenarios.make_generator(cfg.scenario.name)
         policy_mode(plain["lower"])
-        sim_params(plain)
-    except ValueError as exc:
+        build_lower(plain["lower"], sim_params(plain))
+    except (ValueError, TypeError, ImportError) as exc:  # ImportError: lower=nls sans theseus
         print(f"error: {exc}", file=sys.stderr)
         sys.exit(2)
     run_dir = Path(HydraConfig.get().runtime.output_dir)
