@@ -24,6 +24,9 @@ The adjoint kernel solves the binding-set KKT system ``[Q Cᵀ; C −δI]`` of a
 (this solver's or the interior point's) by the same range-space reduction
 ``(CQ⁻¹Cᵀ + δI) w = CQ⁻¹g``, with one step of iterative refinement against ``δ = 0``,
 and writes the gradients with respect to (Q, q, G, h) directly.
+
+Compiled with the fast-math flags that only reassociate and contract (no ``nnan`` /
+``ninf``), so the finiteness and infinity tests stay exact.
 """
 
 from __future__ import annotations
@@ -34,6 +37,8 @@ import numpy as np
 
 from .kernels import njit
 
+FAST = {"nsz", "arcp", "contract", "reassoc"}  # no nnan/ninf: inf and NaN tests stay exact
+
 # Statuses of the forward kernel, per instance.
 CERTIFIED = 0
 INFEASIBLE = 1  # a violated row that no step can repair (or a numerical dead end)
@@ -41,7 +46,7 @@ STEP_CAP = 2
 NOT_PD = 3
 
 
-@njit(cache=True, fastmath={"nsz", "arcp", "contract", "reassoc"})
+@njit(cache=True, fastmath=FAST)
 def _cholesky_strict(A, L, Li, n):
     """Lower Cholesky factor L of A (n×n) and its reciprocal diagonal Li; False if not PD."""
     for j in range(n):
@@ -60,7 +65,7 @@ def _cholesky_strict(A, L, Li, n):
     return True
 
 
-@njit(cache=True, fastmath={"nsz", "arcp", "contract", "reassoc"})
+@njit(cache=True, fastmath=FAST)
 def _cholesky_ridge(A, L, Li, n):
     """Cholesky with a growing ridge where A is not numerically PD (never fails)."""
     scale = 1.0
@@ -82,7 +87,7 @@ def _cholesky_ridge(A, L, Li, n):
         Li[i] = 1.0
 
 
-@njit(cache=True, fastmath={"nsz", "arcp", "contract", "reassoc"})
+@njit(cache=True, fastmath=FAST)
 def _forward(L, Li, b, x, n):
     """x = L⁻¹ b (L lower triangular, Li its reciprocal diagonal)."""
     for i in range(n):
@@ -92,7 +97,7 @@ def _forward(L, Li, b, x, n):
         x[i] = t * Li[i]
 
 
-@njit(cache=True, fastmath={"nsz", "arcp", "contract", "reassoc"})
+@njit(cache=True, fastmath=FAST)
 def _backward(L, Li, b, x, n):
     """x = L⁻ᵀ b."""
     for i in range(n - 1, -1, -1):
@@ -102,7 +107,7 @@ def _backward(L, Li, b, x, n):
         x[i] = t * Li[i]
 
 
-@njit(cache=True, fastmath={"nsz", "arcp", "contract", "reassoc"})
+@njit(cache=True, fastmath=FAST)
 def _gram(WA, k, n, shift, M):
     """M = W_A W_Aᵀ + shift·I for the first k (compact) rows of WA."""
     for a in range(k):
@@ -115,7 +120,7 @@ def _gram(WA, k, n, shift, M):
         M[a, a] += shift
 
 
-@njit(cache=True, fastmath={"nsz", "arcp", "contract", "reassoc"})
+@njit(cache=True, fastmath=FAST)
 def _abs_dot(g, z, n):
     """Σ |g_i z_i|: the rounding scale of g·z."""
     acc = 0.0
@@ -124,7 +129,7 @@ def _abs_dot(g, z, n):
     return acc
 
 
-@njit(cache=True, fastmath={"nsz", "arcp", "contract", "reassoc"})
+@njit(cache=True, fastmath=FAST)
 def solve_batch(Q, q, G, h, feas_tol, max_steps, z_out, lam_out, active_out, steps_out,
                 status_out, res_out, L_out, WA_out, R_out, k_out, order_out):
     """Dual active-set solve of every instance; see the module docstring.
@@ -414,7 +419,7 @@ def solve_batch(Q, q, G, h, feas_tol, max_steps, z_out, lam_out, active_out, ste
                     R_out[b, a, e] = R[a, e] if e <= a else 0.0
 
 
-@njit(cache=True, fastmath={"nsz", "arcp", "contract", "reassoc"})
+@njit(cache=True, fastmath=FAST)
 def _kkt_solve(L, Li, WA, k, n, R, Ri, r_top, r_bot, x_u, x_w, g_hat, t, tmp, v):
     """Solve ``[Q Cᵀ; C −δI] [x_u; x_w] = [r_top; r_bot]``: Q = LLᵀ, W_A = C L⁻ᵀ,
     R = chol(W_A W_Aᵀ + δI) (the range-space reduction of the module docstring)."""
@@ -434,7 +439,7 @@ def _kkt_solve(L, Li, WA, k, n, R, Ri, r_top, r_bot, x_u, x_w, g_hat, t, tmp, v)
     _backward(L, Li, v, x_u, n)
 
 
-@njit(cache=True, fastmath={"nsz", "arcp", "contract", "reassoc"})
+@njit(cache=True, fastmath=FAST)
 def adjoint_batch(Q, G, z, lam, binding, violated, rho, use, factored, L_f, WA_f, R_f, k_f,
                   order_f, grad_z, delta, refine, dQ, dq, dG, dh):
     """Gradients of ``Σ grad_z · z*`` w.r.t. (Q, q, G, h) (outputs zero-initialised).

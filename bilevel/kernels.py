@@ -4,10 +4,11 @@ Why: on a CPU the batched torch interior point is a loop of ≈60 small tensor o
 per iteration whose per-call overhead dominates for the tiny QPs of this library (5
 variables, ≈30 rows). Here each instance runs the *same* Mehrotra predictor–corrector as
 :func:`bilevel.native.interior_point` in compiled scalar code, one instance after another,
-with a hand-written Cholesky of the n×n reduced system. The active-set polish, the
-elastic fallback and the backward pass stay in torch (they run on the kernel's iterates),
-so results are the same to rounding. Used for CPU tensors without equality rows when
-numba is importable; otherwise the torch path runs.
+with a hand-written Cholesky of the n×n reduced system. The active-set polish and the
+elastic fallback stay in torch (they run on the kernel's iterates), so results are the
+same to rounding. Used for CPU tensors without equality rows when numba is importable
+(with ``method="interior_point"``, or for the instances the default dual active-set
+method of :mod:`bilevel.active_set` hands over); otherwise the torch path runs.
 """
 
 from __future__ import annotations

@@ -5,7 +5,14 @@ thousands of environments per step. General solvers (and cvxpylayers around them
 per-instance Python/C boundary cost that dwarfs the arithmetic; here every instance of
 the batch advances together through the same small tensor operations.
 
-Algorithm, per batch:
+On CPU batches without equality rows the default is the compiled **dual active-set**
+method of :mod:`bilevel.active_set` (exact, and several times faster for these sizes);
+the instances it cannot certify (infeasible ones, step cap, Q not PD) come here. The
+implicit backward then runs in its compiled adjoint kernel as well. ``method=
+"interior_point"`` (or ``kernel="torch"``, or a GPU, or equality rows) selects the path
+below for the whole batch.
+
+Algorithm of the interior-point path, per batch:
 
 1. **Mehrotra predictor–corrector interior point** on ``Gz + s = h, s ≥ 0, Az = b`` with
    the normal equations reduced to the n×n matrix ``Q + Gᵀ diag(λ/s) G`` (batched

@@ -185,8 +185,6 @@ def collision_rows_batch(bodies, theta, walls, mask, K, half_link, alpha, d_safe
     exact = np.empty(W, dtype=np.bool_)
     chosen = np.empty(K, dtype=np.int64)
     dc = np.empty(4)
-    ncx = np.empty(4)
-    ncy = np.empty(4)
     bf = np.empty((3, 6))
     wf = np.empty((W, 6))
     for b in range(B):
@@ -227,10 +225,11 @@ def collision_rows_batch(bodies, theta, walls, mask, K, half_link, alpha, d_safe
                 if w < 0 or not d_bw[w] < far / 2:
                     continue
                 wall = wf[w]
-                # (a) the two body corners closest to the wall.
+                # (a) the two body corners closest to the wall (distances first, the
+                # normal only for the two kept).
                 for i in range(4):
                     px, py = _corner(body, i)
-                    dc[i], _, _, ncx[i], ncy[i] = _point_box(px, py, wall)
+                    dc[i] = _point_box_dist(px, py, wall)
                 first, second = -1, -1
                 for i in range(4):
                     if first < 0 or dc[i] < dc[first]:
@@ -241,16 +240,19 @@ def collision_rows_batch(bodies, theta, walls, mask, K, half_link, alpha, d_safe
                 for j in range(2):
                     i = first if j == 0 else second
                     px, py = _corner(body, i)
-                    _write_row(G, h, dist, b, row + j, k, dc[i], px, py, ncx[i], ncy[i],
+                    d, _, _, nx, ny = _point_box(px, py, wall)
+                    _write_row(G, h, dist, b, row + j, k, d, px, py, nx, ny,
                                body, c, s, half_link, alpha, d_safe, dt, h_cap)
                 # (b) the wall corner closest to the body, with its closest point on it.
-                best_d, bx, by, bnx, bny = math.inf, 0.0, 0.0, 0.0, 0.0
+                best_d, best_i = math.inf, 0
                 for i in range(4):
                     px, py = _corner(wall, i)
-                    d, clx, cly, nx, ny = _point_box(px, py, body)
+                    d = _point_box_dist(px, py, body)
                     if d < best_d:
-                        best_d, bx, by, bnx, bny = d, clx, cly, nx, ny
-                _write_row(G, h, dist, b, row + 2, k, best_d, bx, by, -bnx, -bny,
+                        best_d, best_i = d, i
+                px, py = _corner(wall, best_i)
+                d, bx, by, bnx, bny = _point_box(px, py, body)
+                _write_row(G, h, dist, b, row + 2, k, d, bx, by, -bnx, -bny,
                            body, c, s, half_link, alpha, d_safe, dt, h_cap)
 
 

@@ -21,7 +21,7 @@ import torch
 from torch import Tensor
 
 from .config import SimParams
-from .geometry import box_box_distance, boxes_overlap, cast_rays
+from .geometry import any_overlap, box_box_distance, cast_rays
 from .kinematics import (
     integrate,
     payload_twist_from_robots,
@@ -96,6 +96,7 @@ class DQCTSim:
         self.ep_return = z(N)
         self.path_length = z(N)
         self.prev_dist = z(N)
+        self._stale = True
 
     # ------------------------------------------------------------------ set-up
     def _ray_directions(self) -> Tensor:
@@ -116,6 +117,7 @@ class DQCTSim:
         if envs.numel() == 0:
             return
         self.index[envs] = self._draw(envs)
+        self._refresh_instances(envs)
         self.state[envs] = self.pool.start[self.index[envs]]
         self.last_cmd[envs] = 0
         self.robot_vel[envs] = 0
@@ -124,12 +126,33 @@ class DQCTSim:
         self.path_length[envs] = 0
         self.prev_dist[envs] = self.geodesic(self.state[envs, :2], self.index[envs])
 
+    def _refresh_instances(self, envs: Tensor | None = None) -> None:
+        """Per-environment copies of its instance's walls, mask and goal.
+
+        Every step reads them several times (collision test, barrier rows, rays, reward);
+        they change only when an environment draws a new instance.
+        """
+        if envs is None or self._stale:
+            self._stale = False
+            self._walls = self.pool.walls[self.index]
+            self._wall_mask = self.pool.wall_mask[self.index]
+            self._goal = self.pool.goal[self.index]
+            return
+        index = self.index[envs]
+        self._walls[envs] = self.pool.walls[index]
+        self._wall_mask[envs] = self.pool.wall_mask[index]
+        self._goal[envs] = self.pool.goal[index]
+
     # ------------------------------------------------------------------ queries
     def walls(self) -> tuple[Tensor, Tensor]:
-        return self.pool.walls[self.index], self.pool.wall_mask[self.index]
+        if self._stale:
+            self._refresh_instances()
+        return self._walls, self._wall_mask
 
     def goal(self) -> Tensor:
-        return self.pool.goal[self.index]
+        if self._stale:
+            self._refresh_instances()
+        return self._goal
 
     def geodesic(self, points: Tensor, index: Tensor) -> Tensor:
         return self.pool.geodesic(index, points)
@@ -149,8 +172,7 @@ class DQCTSim:
     def collided(self) -> Tensor:
         """Exact separating-axis overlap of any body with any wall, (N,)."""
         walls, mask = self.walls()
-        hit = boxes_overlap(self.bodies()[:, :, None], walls[:, None])
-        return (hit & mask[:, None]).flatten(1).any(-1)
+        return any_overlap(self.bodies(), walls, mask)
 
     def clearance(self) -> Tensor:
         """Smallest signed distance of any body to any wall, (N,)."""
@@ -170,17 +192,18 @@ class DQCTSim:
         last_cmd = self.last_cmd if envs is None else self.last_cmd[envs]
         th = st[:, 2]
         c, s = torch.cos(th), torch.sin(th)
-        goal = self.pool.goal[index] - st[:, :2]
+        goal = (self.goal() if envs is None else self.goal()[envs]) - st[:, :2]
         goal_local = torch.stack([c * goal[:, 0] + s * goal[:, 1],
                                   -s * goal[:, 0] + c * goal[:, 1]], -1)
-        dist = self.geodesic(st[:, :2], index)
-        # Direction of steepest geodesic descent (central differences), payload frame.
+        # Distance, and the direction of steepest geodesic descent (central differences,
+        # payload frame), from one batched lookup at the point and its four neighbours.
         eps = 0.1
-        ex = st.new_tensor([eps, 0.0])
-        ey = st.new_tensor([0.0, eps])
-        gx = self.geodesic(st[:, :2] + ex, index) - self.geodesic(st[:, :2] - ex, index)
-        gy = self.geodesic(st[:, :2] + ey, index) - self.geodesic(st[:, :2] - ey, index)
-        g = -torch.stack([gx, gy], -1)
+        offsets = st.new_tensor([[0.0, 0.0], [eps, 0.0], [-eps, 0.0], [0.0, eps], [0.0, -eps]])
+        n = st.shape[0]
+        pts = (st[None, :, :2] + offsets[:, None]).reshape(-1, 2)
+        look = self.geodesic(pts, index.repeat(5)).reshape(5, n)
+        dist = look[0]
+        g = -torch.stack([look[1] - look[2], look[3] - look[4]], -1)
         g = g / g.norm(dim=-1, keepdim=True).clamp_min(1e-6)
         g_local = torch.stack([c * g[:, 0] + s * g[:, 1], -s * g[:, 0] + c * g[:, 1]], -1)
         rel = st[:, 3:5] - th[:, None]
@@ -201,7 +224,10 @@ class DQCTSim:
         origin = bodies[:, body, :2]  # (B, R, 2)
         angle = bodies[:, body, 2] + self.ray_dirs[:, 1]
         dirs = torch.stack([torch.cos(angle), torch.sin(angle)], -1)
-        walls, mask = self.pool.walls[index], self.pool.wall_mask[index]
+        if index is self.index:
+            walls, mask = self.walls()
+        else:
+            walls, mask = self.pool.walls[index], self.pool.wall_mask[index]
         return cast_rays(origin, dirs, walls, mask, self.params.ray_range)
 
     # ------------------------------------------------------------------ dynamics
@@ -309,6 +335,8 @@ class DQCTSim:
                     "path_length", "prev_dist"):
             setattr(self, key, state[key].to(self.device).clone())
         self.generator.set_state(state["generator"])
+        self._stale = True  # instance caches are rebuilt on next use (index may refer to
+        # another pool until the caller resets, e.g. an evaluation env restored from PPO)
 
     def robot_positions(self) -> Tensor:
         return robot_positions(self.state, self.params.team.link_length)

@@ -315,6 +315,25 @@ def test_state_dict_round_trip_resumes_exactly():
     assert all(torch.equal(x, y) for x, y in zip(ref, again))
 
 
+def test_instance_caches_follow_resets_and_restores_from_another_pool():
+    """Walls/goal are cached per environment; they must track autoresets, and a state
+    restored from a sim on another (larger) pool must not break the next reset."""
+    big = make_pool("left", "train", 12)
+    sim = DQCTSim(big, 16, SimParams.from_dict({"time_limit": 0.3}), seed=1)
+    sim.reset(seed=1)
+    g = torch.Generator().manual_seed(1)
+    for _ in range(8):  # timeouts every 3 steps: instances are redrawn
+        sim.step(torch.randn(16, 5, generator=g) * sim.action_scale)
+        walls, mask = sim.walls()
+        assert torch.equal(walls, sim.pool.walls[sim.index])
+        assert torch.equal(mask, sim.pool.wall_mask[sim.index])
+        assert torch.equal(sim.goal(), sim.pool.goal[sim.index])
+    small = DQCTSim(make_pool("left", "train", 1), 16, sim.params, seed=2)
+    small.load_state_dict(sim.state_dict())  # indices out of range for this pool ...
+    small.reset(seed=2)  # ... until the reset draws new ones
+    assert torch.equal(small.walls()[0], small.pool.walls[small.index])
+
+
 # ---------------------------------------------------------------------- (f) bad input
 @pytest.mark.parametrize("bad", [float("nan"), float("inf"), -float("inf")])
 def test_non_finite_actions_raise_and_leave_the_state_unchanged(bad):
