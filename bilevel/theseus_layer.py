@@ -222,10 +222,11 @@ def _theseus_classes() -> tuple[Any, type, type]:
             return other
 
     class LineSearchGaussNewton(th.GaussNewton):
-        """theseus' Gauss–Newton with a per-instance Armijo backtracking line search."""
+        """theseus' Gauss–Newton with a per-instance Armijo backtracking line search
+        (halving), evaluated on the instances still searching only."""
 
         line_search = True
-        max_halvings = 8
+        max_halvings = 30  # t ≥ 1e-30: a failed search leaves the instance in place
 
         def compute_delta(self, **kwargs: Any) -> Tensor:
             delta = self.linear_solver.solve()
@@ -266,7 +267,10 @@ class NLSLayer(nn.Module):
         rho: penalty weight of the constraints in the last stage. Violations of the
             plain penalty scale like λ/ρ (λ the constraint's multiplier).
         rho_init: first stage of a penalty continuation (``None``: a single stage at
-            ``rho``); stages grow by ``rho_growth`` up to ``rho``.
+            ``rho``); stages grow by ``rho_growth`` up to ``rho``. Starting soft and
+            stiffening, each stage warm-started, is what makes both optimisers reliable on
+            stiff hinges; for non-convex constraints (collision) too soft a start lets
+            iterates tunnel through an obstacle.
         multiplier_updates: augmented-Lagrangian re-solves at ``rho`` (0: plain penalty).
         max_iterations: optimiser iterations per stage.
         truncated_steps: iterations differentiated with ``gradient="truncated"``.
@@ -285,8 +289,8 @@ class NLSLayer(nn.Module):
         optimizer: Optimizer = "gauss_newton",
         gradient: Gradient = "implicit",
         *,
-        rho: float = 1e4,
-        rho_init: float | None = None,
+        rho: float = 1e6,
+        rho_init: float | None = 1.0,
         rho_growth: float = 100.0,
         multiplier_updates: int = 0,
         max_iterations: int = 20,
@@ -417,7 +421,10 @@ class NLSLayer(nn.Module):
             if last:
                 grad0 = self._stationarity(cost, objective, z.detach())
             ctx = nullcontext() if (last and differentiable) else torch.no_grad()
-            with ctx:
+            with ctx, warnings.catch_warnings():
+                # theseus 0.2.3 on numpy 2: np.array(tensor) copy-keyword deprecation
+                warnings.filterwarnings("ignore", category=DeprecationWarning,
+                                        module=r"theseus\.")
                 values, th_info = layer.forward({"z": z if last and differentiable
                                                  else z.detach()}, self._kwargs(last))
             z = values["z"]
