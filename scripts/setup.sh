@@ -19,3 +19,15 @@ if [ ! -f "$stamp" ] || [ "$(cat "$stamp")" != "$want" ]; then
   .venv/bin/python -m pip install -q -e ".[dev,sweep,baselines]"
   echo "$want" > "$stamp"
 fi
+# The optional theseus-ai extra (bilevel.NLSLayer): its own idempotent script, with its own
+# stamp. Non-fatal: without it tests/test_theseus.py skips and lower=nls says how to install.
+# BLCT_NO_THESEUS=1 skips it.
+tstamp=".venv/.theseus-installed"
+twant="$(sha256sum scripts/install_theseus.sh | cut -d' ' -f1)"
+if [ "${BLCT_NO_THESEUS:-0}" != 1 ] && { [ ! -f "$tstamp" ] || [ "$(cat "$tstamp")" != "$twant" ]; }; then
+  if bash scripts/install_theseus.sh; then
+    echo "$twant" > "$tstamp"
+  else
+    echo "[setup] warning: the optional theseus extra did not install; its tests will skip" >&2
+  fi
+fi
