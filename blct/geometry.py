@@ -38,6 +38,7 @@ __all__ = [
     "box_box_signed_distance",
     "ray_box_intersection",
     "cast_rays",
+    "box_rays",
 ]
 
 
@@ -406,3 +407,27 @@ def cast_rays(
     if t.shape[-1] == 0:
         return t.new_full(t.shape[:-1], max_range)
     return t.amin(-1)
+
+
+def box_rays(
+    boxes: Tensor, ray_box: Tensor, ray_angle: Tensor, walls: Tensor, wall_mask: Tensor,
+    max_range: float, compiled: bool | None = None,
+) -> Tensor:
+    """Ranges ``(B, R)`` of rays fixed to boxes: ray r leaves the centre of box
+    ``ray_box[r]`` (of ``boxes (B, k, 5)``) at angle ``ray_angle[r]`` in that box's frame,
+    against ``walls (B, W, 5)`` with ``wall_mask (B, W)``; :func:`cast_rays` otherwise."""
+    if compiled_applies(compiled, boxes, walls, ray_angle):
+        import numpy as np
+
+        from . import kernels
+
+        out = np.empty((boxes.shape[0], ray_box.shape[0]))
+        kernels.box_rays_batch(_f64(boxes), ray_box.long().contiguous().numpy(),
+                               _f64(ray_angle), _f64(walls), wall_mask.contiguous().numpy(),
+                               float(max_range), out)
+        return torch.from_numpy(out).to(boxes.dtype)
+    ray_box = ray_box.long()
+    origin = boxes[:, ray_box, :2]
+    angle = boxes[:, ray_box, 2] + ray_angle
+    dirs = torch.stack([torch.cos(angle), torch.sin(angle)], -1)
+    return cast_rays(origin, dirs, walls, wall_mask, max_range, compiled=False)

@@ -21,7 +21,10 @@ import numpy as np
 
 from bilevel.kernels import AVAILABLE, njit
 
-__all__ = ["AVAILABLE", "cast_rays_batch", "collision_rows_batch", "any_overlap_batch"]
+__all__ = [
+    "AVAILABLE", "any_overlap_batch", "box_rays_batch", "cast_rays_batch",
+    "collision_rows_batch",
+]
 
 FAST = {"nsz", "arcp", "contract"}
 
@@ -114,42 +117,81 @@ def _separated_distance(a, b):
 
 
 @njit(cache=True, fastmath=FAST)
+def box_rays_batch(boxes, ray_box, ray_angle, walls, mask, max_range, out):
+    """Rays fixed to boxes: ray r starts at the centre of box ``ray_box[r]`` at angle
+    ``ray_angle[r]`` in that box's frame (``blct.geometry.box_rays``)."""
+    B, R, nb = boxes.shape[0], ray_box.shape[0], boxes.shape[1]
+    origins = np.empty((B, R, 2))
+    directions = np.empty((B, R, 2))
+    cr = np.empty(R)
+    sr = np.empty(R)
+    for r in range(R):
+        cr[r], sr[r] = math.cos(ray_angle[r]), math.sin(ray_angle[r])
+    cb = np.empty(nb)
+    sb = np.empty(nb)
+    for b in range(B):
+        for k in range(nb):  # cos/sin(heading + φ) by the addition formulas: 2 trig per box
+            cb[k], sb[k] = math.cos(boxes[b, k, 2]), math.sin(boxes[b, k, 2])
+        for r in range(R):
+            k = ray_box[r]
+            origins[b, r, 0] = boxes[b, k, 0]
+            origins[b, r, 1] = boxes[b, k, 1]
+            directions[b, r, 0] = cb[k] * cr[r] - sb[k] * sr[r]
+            directions[b, r, 1] = sb[k] * cr[r] + cb[k] * sr[r]
+    cast_rays_batch(origins, directions, walls, mask, max_range, out)
+
+
+@njit(cache=True, fastmath=FAST)
 def cast_rays_batch(origins, directions, walls, mask, max_range, out):
-    """:func:`blct.geometry.cast_rays` for ``(B, R, 2)`` rays and ``(B, W, 5)`` walls."""
+    """:func:`blct.geometry.cast_rays` for ``(B, R, 2)`` rays and ``(B, W, 5)`` walls.
+
+    Walls outer, rays inner and branch-free (selects, not ifs), so the ray loop
+    vectorises; parallel rays are handled with the same ``tiny`` test as the torch slab.
+    """
     B, R = origins.shape[0], origins.shape[1]
     W = walls.shape[1]
     tiny = math.sqrt(np.finfo(np.float64).tiny)
-    wf = np.empty((W, 6))
+    ox = np.empty(R)
+    oy = np.empty(R)
+    dx = np.empty(R)
+    dy = np.empty(R)
+    best = np.empty(R)
     for b in range(B):
-        _frames(walls[b], mask[b], wf)
         for r in range(R):
-            ox, oy = origins[b, r, 0], origins[b, r, 1]
-            dx, dy = directions[b, r, 0], directions[b, r, 1]
-            best = max_range
-            for w in range(W):
-                if not mask[b, w]:
-                    continue
-                f = wf[w]
-                c, s = f[2], f[3]
-                px, py = ox - f[0], oy - f[1]
-                lo, hi = -math.inf, math.inf
-                for axis in range(2):
-                    half = f[4 + axis]
-                    if axis == 0:
-                        qa, ua = c * px + s * py, c * dx + s * dy
-                    else:
-                        qa, ua = -s * px + c * py, -s * dx + c * dy
-                    if abs(ua) < tiny:
-                        if abs(qa) > half:
-                            lo, hi = math.inf, -math.inf
-                    else:
-                        t1, t2 = (-half - qa) / ua, (half - qa) / ua
-                        lo = max(lo, min(t1, t2))
-                        hi = min(hi, max(t1, t2))
-                t = max(lo, 0.0)
-                if lo <= hi and hi >= 0.0 and t <= max_range and t < best:
-                    best = t
-            out[b, r] = best
+            ox[r] = origins[b, r, 0]
+            oy[r] = origins[b, r, 1]
+            dx[r] = directions[b, r, 0]
+            dy[r] = directions[b, r, 1]
+            best[r] = max_range
+        for w in range(W):
+            if not mask[b, w]:
+                continue
+            cx, cy = walls[b, w, 0], walls[b, w, 1]
+            c, s = math.cos(walls[b, w, 2]), math.sin(walls[b, w, 2])
+            hx, hy = walls[b, w, 3], walls[b, w, 4]
+            for r in range(R):
+                px, py = ox[r] - cx, oy[r] - cy
+                qx, qy = c * px + s * py, -s * px + c * py
+                ux, uy = c * dx[r] + s * dy[r], -s * dx[r] + c * dy[r]
+                par_x = abs(ux) < tiny
+                par_y = abs(uy) < tiny
+                ix = 1.0 / (1.0 if par_x else ux)
+                iy = 1.0 / (1.0 if par_y else uy)
+                a1, a2 = (-hx - qx) * ix, (hx - qx) * ix
+                b1, b2 = (-hy - qy) * iy, (hy - qy) * iy
+                in_x = abs(qx) <= hx
+                in_y = abs(qy) <= hy
+                lox = (-math.inf if in_x else math.inf) if par_x else min(a1, a2)
+                hix = (math.inf if in_x else -math.inf) if par_x else max(a1, a2)
+                loy = (-math.inf if in_y else math.inf) if par_y else min(b1, b2)
+                hiy = (math.inf if in_y else -math.inf) if par_y else max(b1, b2)
+                t_in = max(lox, loy)
+                t_out = min(hix, hiy)
+                t = max(t_in, 0.0)
+                hit = (t_in <= t_out) and (t_out >= 0.0) and (t <= max_range)
+                best[r] = min(best[r], t if hit else max_range)
+        for r in range(R):
+            out[b, r] = best[r]
 
 
 @njit(cache=True, fastmath=FAST)

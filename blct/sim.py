@@ -21,7 +21,7 @@ import torch
 from torch import Tensor
 
 from .config import SimParams
-from .geometry import any_overlap, box_box_distance, cast_rays
+from .geometry import any_overlap, box_box_distance, box_rays
 from .kinematics import (
     integrate,
     payload_twist_from_robots,
@@ -220,15 +220,12 @@ class DQCTSim:
 
     def _ranges(self, state: Tensor, index: Tensor) -> Tensor:
         bodies = team_boxes(state, self.params.team)
-        body = self.ray_dirs[:, 0].long()
-        origin = bodies[:, body, :2]  # (B, R, 2)
-        angle = bodies[:, body, 2] + self.ray_dirs[:, 1]
-        dirs = torch.stack([torch.cos(angle), torch.sin(angle)], -1)
         if index is self.index:
             walls, mask = self.walls()
         else:
             walls, mask = self.pool.walls[index], self.pool.wall_mask[index]
-        return cast_rays(origin, dirs, walls, mask, self.params.ray_range)
+        return box_rays(bodies, self.ray_dirs[:, 0], self.ray_dirs[:, 1], walls, mask,
+                        self.params.ray_range)
 
     # ------------------------------------------------------------------ dynamics
     def saturate(self, z: Tensor) -> Tensor:

@@ -432,6 +432,7 @@ def test_autoreset_observes_only_the_reset_envs_and_padding_is_trimmed():
     angle = boxes[:, body, 2] + sim.ray_dirs[:, 1]
     dirs = torch.stack([torch.cos(angle), torch.sin(angle)], -1)
     rays = cast_rays(boxes[:, body, :2], dirs, walls, mask, sim.params.ray_range)
-    assert torch.equal(sim.ranges(), rays)
+    # (the compiled ray kernel computes in float64, this float32 torch reference does not)
+    torch.testing.assert_close(sim.ranges(), rays, atol=1e-5, rtol=0)
     hit = boxes_overlap(boxes[:, :, None], walls[:, None])
     assert torch.equal(sim.collided(), (hit & mask[:, None]).flatten(1).any(-1))

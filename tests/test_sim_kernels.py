@@ -12,7 +12,7 @@ import torch
 
 from blct import kernels, scenarios
 from blct.config import SimParams
-from blct.geometry import any_overlap, cast_rays
+from blct.geometry import any_overlap, box_rays, cast_rays
 from blct.kinematics import team_boxes
 from blct.lower_level import collision_rows
 from blct.sim import DQCTSim
@@ -99,6 +99,16 @@ def test_rays_match_the_torch_caster(scenario, dtype):
         assert float((got - ref).abs().max()) <= tol * r
         hits += int((ref < r).sum())
     assert hits > 1000
+
+
+def test_box_fixed_rays_match_torch():
+    sim, states = _states("right", torch.float64, steps=8)
+    for state, walls, mask in states:
+        bodies = team_boxes(state, sim.params.team)
+        args = (bodies, sim.ray_dirs[:, 0], sim.ray_dirs[:, 1], walls, mask,
+                sim.params.ray_range)
+        ref, got = box_rays(*args, compiled=False), box_rays(*args, compiled=True)
+        assert float((got - ref).abs().max()) <= 1e-10
 
 
 def test_rays_edge_cases_axis_parallel_inside_and_masked():
