@@ -55,8 +55,10 @@ class QPLayer(nn.Module):
     """Solve ``min ½zᵀQz + qᵀz s.t. Gz ≤ h, Az = b`` for a batch, differentiably.
 
     Args:
-        backend: ``"native"`` (batched torch interior point + active-set polish, the fast
-            path) or ``"cvxpylayers"`` (the independent reference, slow).
+        backend: ``"native"`` (the fast path: on CPU a compiled dual active-set method
+            with a compiled implicit backward, the interior point for what it cannot
+            certify; on GPU a batched torch interior point + active-set polish) or
+            ``"cvxpylayers"`` (the independent reference, slow).
         gradient: ``"implicit"`` (exact Jacobian of the solution map by implicit
             differentiation of the KKT system) or ``"detached"`` (no gradient; the solve
             is treated as part of the environment).

@@ -58,7 +58,7 @@ def _point_box_dist(px, py, f):
     rx = qx - max(min(qx, f[4]), -f[4])
     ry = qy - max(min(qy, f[5]), -f[5])
     if rx != 0.0 or ry != 0.0:
-        return math.hypot(rx, ry)
+        return math.sqrt(rx * rx + ry * ry)  # (libm hypot is several times slower)
     return max(abs(qx) - f[4], abs(qy) - f[5])
 
 
@@ -75,7 +75,7 @@ def _point_box(px, py, f):
     ky = max(min(qy, hy), -hy)
     rx, ry = qx - kx, qy - ky
     if rx != 0.0 or ry != 0.0:
-        d = math.hypot(rx, ry)
+        d = math.sqrt(rx * rx + ry * ry)
         nlx, nly, clx, cly = rx / d, ry / d, kx, ky
     else:
         ex, ey = abs(qx) - hx, abs(qy) - hy
@@ -105,14 +105,20 @@ def _sat_depth(a, b):
 
 
 @njit(cache=True, fastmath=FAST)
-def _separated_distance(a, b):
-    """Distance of two non-penetrating boxes: the least of the 8 vertex-edge distances."""
+def _corners(f, out):
+    """All four corners of a box frame into ``out (4, 2)``."""
+    for i in range(4):
+        out[i, 0], out[i, 1] = _corner(f, i)
+
+
+@njit(cache=True, fastmath=FAST)
+def _separated_distance(a, b, ca, cb):
+    """Distance of two non-penetrating boxes (corners ``ca``, ``cb``): the least of the 8
+    vertex-edge distances."""
     best = math.inf
     for i in range(4):
-        px, py = _corner(a, i)
-        best = min(best, _point_box_dist(px, py, b))
-        px, py = _corner(b, i)
-        best = min(best, _point_box_dist(px, py, a))
+        best = min(best, _point_box_dist(ca[i, 0], ca[i, 1], b))
+        best = min(best, _point_box_dist(cb[i, 0], cb[i, 1], a))
     return best
 
 
@@ -229,12 +235,20 @@ def collision_rows_batch(bodies, theta, walls, mask, K, half_link, alpha, d_safe
     dc = np.empty(4)
     bf = np.empty((3, 6))
     wf = np.empty((W, 6))
+    bc = np.empty((3, 4, 2))  # corners, computed once per box
+    wcn = np.empty((W, 4, 2))
     for b in range(B):
         c, s = math.cos(theta[b]), math.sin(theta[b])
         _frames(bodies[b], None, bf)
         _frames(walls[b], mask[b], wf)
         for k in range(3):
+            _corners(bf[k], bc[k])
+        for w in range(W):
+            if mask[b, w]:
+                _corners(wf[w], wcn[w])
+        for k in range(3):
             body = bf[k]
+            cbody = bc[k]
             # The SAT gap is the exact distance when penetrating and a lower bound on it
             # when separated, so vertex-edge distances are computed only for walls whose
             # bound could still place them among the K nearest.
@@ -259,7 +273,7 @@ def collision_rows_batch(bodies, theta, walls, mask, K, half_link, alpha, d_safe
                             best, arg = d_bw[w], w
                     if arg < 0 or exact[arg]:
                         break
-                    d_bw[arg] = _separated_distance(body, wf[arg])
+                    d_bw[arg] = _separated_distance(body, wf[arg], cbody, wcn[arg])
                     exact[arg] = True
                 chosen[kk] = arg
             for kk in range(K):
@@ -269,9 +283,9 @@ def collision_rows_batch(bodies, theta, walls, mask, K, half_link, alpha, d_safe
                 wall = wf[w]
                 # (a) the two body corners closest to the wall (distances first, the
                 # normal only for the two kept).
+                cwall = wcn[w]
                 for i in range(4):
-                    px, py = _corner(body, i)
-                    dc[i] = _point_box_dist(px, py, wall)
+                    dc[i] = _point_box_dist(cbody[i, 0], cbody[i, 1], wall)
                 first, second = -1, -1
                 for i in range(4):
                     if first < 0 or dc[i] < dc[first]:
@@ -281,19 +295,17 @@ def collision_rows_batch(bodies, theta, walls, mask, K, half_link, alpha, d_safe
                 row = (k * K + kk) * 3
                 for j in range(2):
                     i = first if j == 0 else second
-                    px, py = _corner(body, i)
+                    px, py = cbody[i, 0], cbody[i, 1]
                     d, _, _, nx, ny = _point_box(px, py, wall)
                     _write_row(G, h, dist, b, row + j, k, d, px, py, nx, ny,
                                body, c, s, half_link, alpha, d_safe, dt, h_cap)
                 # (b) the wall corner closest to the body, with its closest point on it.
                 best_d, best_i = math.inf, 0
                 for i in range(4):
-                    px, py = _corner(wall, i)
-                    d = _point_box_dist(px, py, body)
+                    d = _point_box_dist(cwall[i, 0], cwall[i, 1], body)
                     if d < best_d:
                         best_d, best_i = d, i
-                px, py = _corner(wall, best_i)
-                d, bx, by, bnx, bny = _point_box(px, py, body)
+                d, bx, by, bnx, bny = _point_box(cwall[best_i, 0], cwall[best_i, 1], body)
                 _write_row(G, h, dist, b, row + 2, k, d, bx, by, -bnx, -bny,
                            body, c, s, half_link, alpha, d_safe, dt, h_cap)
 
