@@ -247,16 +247,17 @@ def markdown(res: dict) -> str:
                 f"{r['nls_iterations_mean']:.1f} |")
         lines.append("")
     if "training" in res:
-        lines += ["## (c) Training (same budget and seed; 100 held-out test instances)", "",
+        lines += ["## (c) Training (same budget; 100 held-out test instances)", "",
                   "| lower level | test success | collisions | timeouts | execution time (s) | "
-                  "path length (m) | planning / decision (ms) | training wall time |",
+                  "path length (m) | planning / decision (ms) | training wall time "
+                  "(with validation) |",
                   "|---|---|---|---|---|---|---|---|"]
         for label, r in res["training"].items():
             lines.append(
                 f"| {label} | {100 * r['success_rate']:.0f} % | "
                 f"{100 * r['collision_rate']:.0f} % | {100 * r['timeout_rate']:.0f} % | "
                 f"{r['execution_time_s']:.2f} | {r['path_length_m']:.2f} | "
-                f"{1e3 * r['planning_time_per_decision_s']:.1f} | "
+                f"{1e3 * r['planning_time_per_decision_s']:.2f} | "
                 f"{r['train_wall_time_s'] / 60:.1f} min ({r['steps']:.0f} steps) |")
         lines.append("")
     return "\n".join(lines)

@@ -17,4 +17,6 @@ def test_readme_has_python_examples():
 
 @pytest.mark.parametrize("index", range(len(BLOCKS)))
 def test_readme_example_runs(index: int):
+    if "NLSLayer" in BLOCKS[index]:  # the optional theseus extra
+        pytest.importorskip("theseus")
     exec(compile(BLOCKS[index], f"README block {index}", "exec"), {})
