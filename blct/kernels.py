@@ -23,7 +23,7 @@ from bilevel.kernels import AVAILABLE, njit
 
 __all__ = [
     "AVAILABLE", "any_overlap_batch", "box_rays_batch", "cast_rays_batch",
-    "collision_rows_batch",
+    "collision_rows_batch", "velocity_rows_batch",
 ]
 
 FAST = {"nsz", "arcp", "contract"}
@@ -328,3 +328,37 @@ def _write_row(G, h, dist, b, row, k, d, px, py, nx, ny, body, c, s, half_link, 
         G[b, row, 2 + k] = -spin
     h[b, row] = min(alpha * (d - d_safe) / dt, h_cap)
     dist[b, row] = d
+
+
+@njit(cache=True, fastmath=FAST)
+def velocity_rows_batch(state, half_link, vx_max, vy_max, omega_max, omega_p_max, G, h):
+    """:func:`blct.lower_level.velocity_rows` into rows 0–13 of ``G (B, m, 5)``, ``h``.
+
+    Robot k's own-frame forward/lateral velocity is ``e(ψ_k − θ)·D_k z`` /
+    ``e⊥(ψ_k − θ)·D_k z`` with ``D_k z = (v_x, v_y + s_k (L/2) ω_p)``.
+    """
+    for b in range(state.shape[0]):
+        th = state[b, 2]
+        for k in range(2):
+            sign = 1.0 if k == 0 else -1.0
+            rel = state[b, 3 + k] - th
+            c, s = math.cos(rel), math.sin(rel)
+            row = 4 * k
+            for j, (ex, ey, lim) in enumerate(((c, s, vx_max), (-s, c, vy_max))):
+                for flip in range(2):
+                    sg = 1.0 if flip == 0 else -1.0
+                    r = row + 2 * j + flip
+                    G[b, r, 0] = sg * ex
+                    G[b, r, 1] = sg * ey
+                    G[b, r, 2] = sg * ey * sign * half_link
+                    G[b, r, 3] = 0.0
+                    G[b, r, 4] = 0.0
+                    h[b, r] = lim
+        for j in range(3):
+            col = 3 + j if j < 2 else 2
+            for flip in range(2):
+                r = 8 + 2 * j + flip
+                for i in range(5):
+                    G[b, r, i] = 0.0
+                G[b, r, col] = 1.0 if flip == 0 else -1.0
+                h[b, r] = omega_max if j < 2 else omega_p_max

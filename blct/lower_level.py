@@ -146,6 +146,30 @@ def collision_rows(
     return G, h, torch.where(ok, d, torch.full_like(d, FAR)).reshape(N, -1)
 
 
+def _constraint_rows_compiled(
+    state: Tensor, walls: Tensor, wall_mask: Tensor, params: SimParams
+) -> dict[str, Tensor]:
+    import numpy as np
+
+    from . import kernels
+
+    team, low = params.team, params.lower
+    K = min(low.walls_per_body, walls.shape[1])
+    N, R = state.shape[0], 3 * K * 3
+    G, h = np.zeros((N, 14 + R, 5)), np.full((N, 14 + R), H_CAP)
+    d = np.full((N, R), FAR)
+    f64 = lambda x: x.detach().to(torch.float64).contiguous().numpy()  # noqa: E731
+    st = f64(state)
+    kernels.velocity_rows_batch(st, 0.5 * team.link_length, team.vx_max, team.vy_max,
+                                team.omega_max, low.omega_payload_max, G, h)
+    kernels.collision_rows_batch(
+        f64(team_boxes(state, team)), np.ascontiguousarray(st[:, 2]), f64(walls),
+        wall_mask.contiguous().numpy(), K, 0.5 * team.link_length, low.alpha, low.d_safe,
+        params.dt, H_CAP, FAR, G[:, 14:], h[:, 14:], d)
+    t = lambda x: torch.from_numpy(x).to(state.dtype)  # noqa: E731
+    return {"G": t(G), "h": t(h)}
+
+
 def _collision_rows_compiled(
     state: Tensor, bodies: Tensor, walls: Tensor, wall_mask: Tensor, params: SimParams, K: int
 ) -> tuple[Tensor, Tensor, Tensor]:
@@ -165,9 +189,16 @@ def _collision_rows_compiled(
 
 
 def constraint_rows(
-    state: Tensor, walls: Tensor, wall_mask: Tensor, params: SimParams
+    state: Tensor, walls: Tensor, wall_mask: Tensor, params: SimParams,
+    compiled: bool | None = None,
 ) -> dict[str, Tensor]:
-    """The lower level's context: ``{"G": (N, m, 5), "h": (N, m)}``."""
+    """The lower level's context: ``{"G": (N, m, 5), "h": (N, m)}``.
+
+    On CPU without gradients both parts are written by the compiled kernels into one
+    array (see :func:`blct.geometry.compiled_applies`); otherwise torch.
+    """
+    if compiled_applies(compiled, state, walls):
+        return _constraint_rows_compiled(state, walls, wall_mask, params)
     Gv, hv = velocity_rows(state, params)
     Gc, hc, _ = collision_rows(state, walls, wall_mask, params)
     return {"G": torch.cat([Gv, Gc], 1), "h": torch.cat([hv, hc], 1)}

@@ -14,7 +14,7 @@ from blct import kernels, scenarios
 from blct.config import SimParams
 from blct.geometry import any_overlap, box_rays, cast_rays
 from blct.kinematics import team_boxes
-from blct.lower_level import collision_rows
+from blct.lower_level import collision_rows, constraint_rows
 from blct.sim import DQCTSim
 
 pytestmark = pytest.mark.skipif(not kernels.AVAILABLE, reason="numba not importable")
@@ -77,6 +77,24 @@ def test_collision_rows_match_the_torch_builder(scenario, dtype):
         err = _matched_error(_row_key(*got), _row_key(*ref), state.shape[0], K)
         assert float(err.max()) <= tol, float(err.max())
     assert near > 50  # the rollouts do come close to walls
+
+
+@pytest.mark.parametrize("scenario", ["left", "right"])
+def test_full_context_matches_the_torch_builder(scenario):
+    """Velocity rows (exactly the same layout) and barrier rows, written in one array."""
+    sim, states = _states(scenario, torch.float64, steps=12)
+    K = sim.params.lower.walls_per_body
+    for state, walls, mask in states:
+        ref = constraint_rows(state, walls, mask, sim.params, compiled=False)
+        got = constraint_rows(state, walls, mask, sim.params, compiled=True)
+        assert got["G"].shape == ref["G"].shape and got["h"].shape == ref["h"].shape
+        torch.testing.assert_close(got["G"][:, :14], ref["G"][:, :14], atol=1e-12, rtol=0)
+        torch.testing.assert_close(got["h"][:, :14], ref["h"][:, :14], atol=0, rtol=0)
+        # barrier rows: compare as in the collision-row test (tied witnesses may swap)
+        d = collision_rows(state, walls, mask, sim.params, compiled=False)[2]
+        a = _row_key(got["G"][:, 14:], got["h"][:, 14:], d)
+        r = _row_key(ref["G"][:, 14:], ref["h"][:, 14:], d)
+        assert float(_matched_error(a, r, state.shape[0], K).max()) <= 1e-9
 
 
 @pytest.mark.parametrize("scenario", ["left", "forward"])
