@@ -137,8 +137,6 @@ def solve_batch(Q, q, G, h, feas_tol, max_steps, z_out, lam_out, active_out, ste
     Besides the solution it writes, per instance, the primal and dual residuals
     (``res_out``) and the factors the adjoint reuses: L, the k working rows W_A in
     working-set order (their row indices in ``order_out``) and R = chol(W_A W_Aᵀ).
-    Inner loops are written out: with n ≈ 5 a helper call per step costs as much as
-    the arithmetic.
     """
     B = G.shape[0]
     m = G.shape[1]
@@ -182,22 +180,16 @@ def solve_batch(Q, q, G, h, feas_tol, max_steps, z_out, lam_out, active_out, ste
         if not (q_pd if shared_q else _cholesky_strict(Qb, L, Li, n)):
             status = NOT_PD
         else:
-            for i in range(n):  # c = L⁻¹q, u = −c (the unconstrained minimiser)
-                acc = qb[i]
-                for e in range(i):
-                    acc -= L[i, e] * c[e]
-                c[i] = acc * Li[i]
+            _forward(L, Li, qb, c, n)  # c = L⁻¹q, u = −c (the unconstrained minimiser)
+            for i in range(n):
                 u[i] = -c[i]
             p = -1
             while True:
                 if p < 0:
                     # z = L⁻ᵀu, then the most violated row (in distance), or done.
+                    _backward(L, Li, u, z, n)
                     zmax = 0.0
-                    for i in range(n - 1, -1, -1):
-                        acc = u[i]
-                        for e in range(i + 1, n):
-                            acc -= L[e, i] * z[e]
-                        z[i] = acc * Li[i]
+                    for i in range(n):
                         zmax = max(zmax, abs(z[i]))
                     best = 0.0
                     for j in range(m):
@@ -223,12 +215,9 @@ def solve_batch(Q, q, G, h, feas_tol, max_steps, z_out, lam_out, active_out, ste
                     if p < 0:
                         break
                     if not have_w[p]:
+                        _forward(L, Li, Gb[p], W[p], n)
                         acc_c = 0.0
                         for i in range(n):
-                            acc = Gb[p, i]
-                            for e in range(i):
-                                acc -= L[i, e] * W[p, e]
-                            W[p, i] = acc * Li[i]
                             acc_c += W[p, i] * c[i]
                         wc[p] = acc_c
                         have_w[p] = True
@@ -243,16 +232,8 @@ def solve_batch(Q, q, G, h, feas_tol, max_steps, z_out, lam_out, active_out, ste
                     for i in range(n):
                         acc += WA[a, i] * W[p, i]
                     t[a] = acc
-                for a in range(k):  # y = R⁻¹t
-                    acc = t[a]
-                    for e in range(a):
-                        acc -= R[a, e] * y[e]
-                    y[a] = acc * Ri[a]
-                for a in range(k - 1, -1, -1):  # r = R⁻ᵀy
-                    acc = y[a]
-                    for e in range(a + 1, k):
-                        acc -= R[e, a] * r[e]
-                    r[a] = acc * Ri[a]
+                _forward(R, Ri, t, y, k)  # y = R⁻¹t (kept: it is R's new row on an add)
+                _backward(R, Ri, y, r, k)  # r = R⁻ᵀy
                 wp2 = 0.0
                 dd = 0.0
                 viol = -hb[p]
@@ -292,15 +273,9 @@ def solve_batch(Q, q, G, h, feas_tol, max_steps, z_out, lam_out, active_out, ste
                     in_set[p] = True
                     k += 1
                     for a in range(k):
-                        acc = -(hb[act[a]] + wc[act[a]])
-                        for e in range(a):
-                            acc -= R[a, e] * y[e]
-                        y[a] = acc * Ri[a]
-                    for a in range(k - 1, -1, -1):
-                        acc = y[a]
-                        for e in range(a + 1, k):
-                            acc -= R[e, a] * r[e]
-                        r[a] = acc * Ri[a]
+                        t[a] = -(hb[act[a]] + wc[act[a]])
+                    _forward(R, Ri, t, y, k)
+                    _backward(R, Ri, y, r, k)
                     for i in range(n):
                         acc = -c[i]
                         for a in range(k):
@@ -340,11 +315,7 @@ def solve_batch(Q, q, G, h, feas_tol, max_steps, z_out, lam_out, active_out, ste
                     for a in range(k):
                         acc -= Gb[act[a], i] * lam[act[a]]
                     d[i] = acc  # −(Qz + q + Cᵀμ)
-                for i in range(n):  # d ← L⁻¹d
-                    acc = d[i]
-                    for e in range(i):
-                        acc -= L[i, e] * d[e]
-                    d[i] = acc * Li[i]
+                _forward(L, Li, d, d, n)  # d ← L⁻¹d (in place: row i reads d[:i] only)
                 for a in range(k):  # t = W_A L⁻¹ r_top − (h_A − C z)
                     ja = act[a]
                     acc = hb[ja]
@@ -354,16 +325,8 @@ def solve_batch(Q, q, G, h, feas_tol, max_steps, z_out, lam_out, active_out, ste
                     for i in range(n):
                         acc += WA[a, i] * d[i]
                     t[a] = acc
-                for a in range(k):
-                    acc = t[a]
-                    for e in range(a):
-                        acc -= R[a, e] * y[e]
-                    y[a] = acc * Ri[a]
-                for a in range(k - 1, -1, -1):
-                    acc = y[a]
-                    for e in range(a + 1, k):
-                        acc -= R[e, a] * r[e]
-                    r[a] = acc * Ri[a]
+                _forward(R, Ri, t, y, k)
+                _backward(R, Ri, y, r, k)
                 for i in range(n):  # u ← u + L⁻¹r_top − W_Aᵀ dμ  (du in u-space)
                     acc = d[i]
                     for a in range(k):
