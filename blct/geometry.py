@@ -141,8 +141,8 @@ def any_overlap(bodies: Tensor, walls: Tensor, wall_mask: Tensor,
         from . import kernels
 
         out = np.empty(bodies.shape[0], dtype=np.bool_)
-        kernels.any_overlap_batch(_f64(bodies), _f64(walls), wall_mask.contiguous().numpy(),
-                                  out)
+        kernels.any_overlap_batch(float64_numpy(bodies), float64_numpy(walls),
+                                  wall_mask.contiguous().numpy(), out)
         return torch.from_numpy(out)
     hit = boxes_overlap(bodies[:, :, None], walls[:, None])
     return (hit & wall_mask[:, None]).flatten(1).any(-1)
@@ -373,7 +373,8 @@ def compiled_applies(compiled: bool | None, *tensors: Tensor) -> bool:
     return usable if compiled is None else bool(compiled)
 
 
-def _f64(x: Tensor):
+def float64_numpy(x: Tensor):
+    """A detached, contiguous float64 numpy copy (or view) of ``x``, for the kernels."""
     return x.detach().to(torch.float64).contiguous().numpy()
 
 
@@ -397,7 +398,7 @@ def cast_rays(
         B, R = origins.shape[:2]
         out = np.empty((B, R))
         o, d = torch.broadcast_tensors(origins, directions)
-        kernels.cast_rays_batch(_f64(o), _f64(d), _f64(boxes),
+        kernels.cast_rays_batch(float64_numpy(o), float64_numpy(d), float64_numpy(boxes),
                                 box_mask.contiguous().numpy(), float(max_range), out)
         return torch.from_numpy(out).to(origins.dtype)
     t = ray_box_intersection(
@@ -422,9 +423,9 @@ def box_rays(
         from . import kernels
 
         out = np.empty((boxes.shape[0], ray_box.shape[0]))
-        kernels.box_rays_batch(_f64(boxes), ray_box.long().contiguous().numpy(),
-                               _f64(ray_angle), _f64(walls), wall_mask.contiguous().numpy(),
-                               float(max_range), out)
+        kernels.box_rays_batch(float64_numpy(boxes), ray_box.long().contiguous().numpy(),
+                               float64_numpy(ray_angle), float64_numpy(walls),
+                               wall_mask.contiguous().numpy(), float(max_range), out)
         return torch.from_numpy(out).to(boxes.dtype)
     ray_box = ray_box.long()
     origin = boxes[:, ray_box, :2]

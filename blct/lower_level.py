@@ -34,6 +34,7 @@ from .geometry import (
     box_box_signed_distance,
     box_corners,
     compiled_applies,
+    float64_numpy,
     point_box_distance,
 )
 from .kinematics import SIGNS, robot_velocity_matrix, team_boxes, unit
@@ -146,6 +147,21 @@ def collision_rows(
     return G, h, torch.where(ok, d, torch.full_like(d, FAR)).reshape(N, -1)
 
 
+def _barrier_rows_into(
+    state: Tensor, bodies: Tensor, walls: Tensor, wall_mask: Tensor, params: SimParams,
+    K: int, G, h, d,
+) -> None:
+    """Run the compiled barrier-row kernel into preallocated numpy arrays (G, h, d),
+    pre-filled with 0, :data:`H_CAP` and :data:`FAR`."""
+    from . import kernels
+
+    low = params.lower
+    kernels.collision_rows_batch(
+        float64_numpy(bodies), float64_numpy(state[:, 2]), float64_numpy(walls),
+        wall_mask.contiguous().numpy(), K, 0.5 * params.team.link_length, low.alpha,
+        low.d_safe, params.dt, H_CAP, FAR, G, h, d)
+
+
 def _constraint_rows_compiled(
     state: Tensor, walls: Tensor, wall_mask: Tensor, params: SimParams
 ) -> dict[str, Tensor]:
@@ -157,17 +173,11 @@ def _constraint_rows_compiled(
     K = min(low.walls_per_body, walls.shape[1])
     N, R = state.shape[0], 3 * K * 3
     G, h = np.zeros((N, 14 + R, 5)), np.full((N, 14 + R), H_CAP)
-    d = np.full((N, R), FAR)
-    f64 = lambda x: x.detach().to(torch.float64).contiguous().numpy()  # noqa: E731
-    st = f64(state)
-    kernels.velocity_rows_batch(st, 0.5 * team.link_length, team.vx_max, team.vy_max,
-                                team.omega_max, low.omega_payload_max, G, h)
-    kernels.collision_rows_batch(
-        f64(team_boxes(state, team)), np.ascontiguousarray(st[:, 2]), f64(walls),
-        wall_mask.contiguous().numpy(), K, 0.5 * team.link_length, low.alpha, low.d_safe,
-        params.dt, H_CAP, FAR, G[:, 14:], h[:, 14:], d)
-    t = lambda x: torch.from_numpy(x).to(state.dtype)  # noqa: E731
-    return {"G": t(G), "h": t(h)}
+    kernels.velocity_rows_batch(float64_numpy(state), 0.5 * team.link_length, team.vx_max,
+                                team.vy_max, team.omega_max, low.omega_payload_max, G, h)
+    _barrier_rows_into(state, team_boxes(state, team), walls, wall_mask, params, K,
+                       G[:, 14:], h[:, 14:], np.full((N, R), FAR))
+    return {"G": torch.from_numpy(G).to(state.dtype), "h": torch.from_numpy(h).to(state.dtype)}
 
 
 def _collision_rows_compiled(
@@ -175,17 +185,10 @@ def _collision_rows_compiled(
 ) -> tuple[Tensor, Tensor, Tensor]:
     import numpy as np
 
-    from . import kernels
-
-    low = params.lower
     N, R = state.shape[0], 3 * K * 3
     G, h, d = np.zeros((N, R, 5)), np.full((N, R), H_CAP), np.full((N, R), FAR)
-    f64 = lambda x: x.detach().to(torch.float64).contiguous().numpy()  # noqa: E731
-    kernels.collision_rows_batch(
-        f64(bodies), f64(state[:, 2]), f64(walls), wall_mask.contiguous().numpy(), K,
-        0.5 * params.team.link_length, low.alpha, low.d_safe, params.dt, H_CAP, FAR, G, h, d)
-    t = lambda x: torch.from_numpy(x).to(state.dtype)  # noqa: E731
-    return t(G), t(h), t(d)
+    _barrier_rows_into(state, bodies, walls, wall_mask, params, K, G, h, d)
+    return tuple(torch.from_numpy(x).to(state.dtype) for x in (G, h, d))
 
 
 def constraint_rows(
