@@ -31,27 +31,12 @@ import torch
 from torch import Tensor
 
 from .info import STATUS_NAMES, QPInfo
-from .qp import QP
+from .qp import QP, check_field
 
 Residual = Callable[[Tensor, Mapping[str, Tensor]], Tensor]
 
 _TENSORS = ("W", "r", "G", "h", "A", "b", "z0")
 _NDIM = {"W": 2, "r": 1, "G": 2, "h": 1, "A": 2, "b": 1, "z0": 1}
-
-
-def _check(name: str, x: Tensor, ndim: int) -> Tensor:
-    if not isinstance(x, Tensor):
-        raise TypeError(f"NLSProblem.{name} must be a torch.Tensor, got {type(x).__name__}")
-    if x.ndim not in (ndim, ndim + 1):
-        raise ValueError(
-            f"NLSProblem.{name} must have {ndim} dims (unbatched) or {ndim + 1} (batched), "
-            f"got shape {tuple(x.shape)}"
-        )
-    if not x.dtype.is_floating_point:
-        raise TypeError(f"NLSProblem.{name} must be float32 or float64, got {x.dtype}")
-    if not bool(torch.isfinite(x).all()):
-        raise ValueError(f"NLSProblem.{name} contains NaN or inf (shape {tuple(x.shape)})")
-    return x if x.ndim == ndim + 1 else x.unsqueeze(0)
 
 
 def _mv(M: Tensor, v: Tensor) -> Tensor:
@@ -95,7 +80,7 @@ class NLSProblem:
         for name in _TENSORS:
             x = getattr(self, name)
             if x is not None:
-                object.__setattr__(self, name, _check(name, x, _NDIM[name]))
+                object.__setattr__(self, name, check_field(name, x, _NDIM[name], "NLSProblem"))
         for name in ("residual", "constraint"):
             fn = getattr(self, name)
             if fn is not None and not callable(fn):

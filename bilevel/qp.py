@@ -13,29 +13,34 @@ import torch
 from torch import Tensor
 
 
-def _check(name: str, x: Tensor, ndim: int) -> Tensor:
+def check_field(name: str, x: Tensor, ndim: int, owner: str = "QP") -> Tensor:
+    """Validate one (optionally batched) problem field; errors read ``owner.name``.
+
+    Returns the field with a leading batch dimension. Shared by :class:`QP` and
+    :class:`bilevel.nls.NLSProblem`.
+    """
     if not isinstance(x, Tensor):
-        raise TypeError(f"QP.{name} must be a torch.Tensor, got {type(x).__name__}")
+        raise TypeError(f"{owner}.{name} must be a torch.Tensor, got {type(x).__name__}")
     if x.ndim not in (ndim, ndim + 1):
         raise ValueError(
-            f"QP.{name} must have {ndim} dims (unbatched) or {ndim + 1} (batched), "
+            f"{owner}.{name} must have {ndim} dims (unbatched) or {ndim + 1} (batched), "
             f"got shape {tuple(x.shape)}"
         )
     if not x.dtype.is_floating_point:
-        raise TypeError(f"QP.{name} must be float32 or float64, got {x.dtype}")
+        raise TypeError(f"{owner}.{name} must be float32 or float64, got {x.dtype}")
     # One reduction first (a NaN/inf anywhere makes the sum non-finite); the elementwise
     # test only runs when the sum overflowed or something is wrong.
     if not bool(torch.isfinite(x.sum())) and not bool(torch.isfinite(x).all()):
-        raise ValueError(f"QP.{name} contains NaN or inf (shape {tuple(x.shape)})")
+        raise ValueError(f"{owner}.{name} contains NaN or inf (shape {tuple(x.shape)})")
     return x if x.ndim == ndim + 1 else x.unsqueeze(0)
 
 
 def _validate(Q, q, G, h, A, b):
     """Shapes, dtypes, devices and finiteness; every error names the offending field."""
-    Q = _check("Q", Q, 2)
-    q = _check("q", q, 1)
-    G = _check("G", G, 2)
-    h = _check("h", h, 1)
+    Q = check_field("Q", Q, 2)
+    q = check_field("q", q, 1)
+    G = check_field("G", G, 2)
+    h = check_field("h", h, 1)
     n = Q.shape[-1]
     if Q.shape[-2] != n:
         raise ValueError(f"QP.Q must be square (..., n, n), got shape {tuple(Q.shape)}")
@@ -51,8 +56,8 @@ def _validate(Q, q, G, h, A, b):
         raise ValueError("QP.A and QP.b must be given together")
     fields = {"Q": Q, "q": q, "G": G, "h": h}
     if A is not None:
-        A = _check("A", A, 2)
-        b = _check("b", b, 1)
+        A = check_field("A", A, 2)
+        b = check_field("b", b, 1)
         if A.shape[-1] != n:
             raise ValueError(f"QP.A has shape {tuple(A.shape)}, expected (..., p, {n})")
         if b.shape[-1] != A.shape[-2]:
@@ -107,8 +112,8 @@ class QP:
         b: Tensor | None = None,
     ) -> QP:
         """``min ½‖Wz − r‖²``: Q = WᵀW, q = −Wᵀr. W must have full column rank."""
-        W = _check("W", W, 2)
-        r = _check("r", r, 1)
+        W = check_field("W", W, 2)
+        r = check_field("r", r, 1)
         if r.shape[-1] != W.shape[-2]:
             raise ValueError(
                 f"QP.r has shape {tuple(r.shape)}, expected (..., {W.shape[-2]}) to match W"
