@@ -23,7 +23,7 @@ from bilevel.kernels import AVAILABLE, njit
 
 __all__ = [
     "AVAILABLE", "any_overlap_batch", "box_rays_batch", "cast_rays_batch",
-    "collision_rows_batch", "velocity_rows_batch",
+    "collision_rows_batch", "velocity_rows_batch", "wall_frames_batch",
 ]
 
 FAST = {"nsz", "arcp", "contract"}
@@ -123,81 +123,92 @@ def _separated_distance(a, b, ca, cb):
 
 
 @njit(cache=True, fastmath=FAST)
-def box_rays_batch(boxes, ray_box, ray_angle, walls, mask, max_range, out):
-    """Rays fixed to boxes: ray r starts at the centre of box ``ray_box[r]`` at angle
-    ``ray_angle[r]`` in that box's frame (``blct.geometry.box_rays``)."""
-    B, R, nb = boxes.shape[0], ray_box.shape[0], boxes.shape[1]
-    origins = np.empty((B, R, 2))
-    directions = np.empty((B, R, 2))
-    cr = np.empty(R)
-    sr = np.empty(R)
-    for r in range(R):
-        cr[r], sr[r] = math.cos(ray_angle[r]), math.sin(ray_angle[r])
-    cb = np.empty(nb)
-    sb = np.empty(nb)
-    for b in range(B):
-        for k in range(nb):  # cos/sin(heading + φ) by the addition formulas: 2 trig per box
-            cb[k], sb[k] = math.cos(boxes[b, k, 2]), math.sin(boxes[b, k, 2])
-        for r in range(R):
-            k = ray_box[r]
-            origins[b, r, 0] = boxes[b, k, 0]
-            origins[b, r, 1] = boxes[b, k, 1]
-            directions[b, r, 0] = cb[k] * cr[r] - sb[k] * sr[r]
-            directions[b, r, 1] = sb[k] * cr[r] + cb[k] * sr[r]
-    cast_rays_batch(origins, directions, walls, mask, max_range, out)
+def _box_ray_starts(bf, ray_box, cr, sr, ox, oy, dx, dy):
+    """Origins and world directions of rays fixed to the boxes of frames ``bf``: ray r
+    leaves the centre of box ``ray_box[r]`` at the angle with cosine/sine ``cr[r]``,
+    ``sr[r]`` in that box's frame (directions by the angle-addition formulas)."""
+    for r in range(ray_box.shape[0]):
+        f = bf[ray_box[r]]
+        ox[r], oy[r] = f[0], f[1]
+        dx[r] = f[2] * cr[r] - f[3] * sr[r]
+        dy[r] = f[3] * cr[r] + f[2] * sr[r]
 
 
 @njit(cache=True, fastmath=FAST)
-def cast_rays_batch(origins, directions, walls, mask, max_range, out):
-    """:func:`blct.geometry.cast_rays` for ``(B, R, 2)`` rays and ``(B, W, 5)`` walls.
+def _cast_rays_env(ox, oy, dx, dy, wf, wmask, max_range, best):
+    """Nearest hit of each ray ``(ox, oy, dx, dy)[r]`` over the valid wall frames ``wf``.
 
     Walls outer, rays inner and branch-free (selects, not ifs), so the ray loop
     vectorises; parallel rays are handled with the same ``tiny`` test as the torch slab.
     """
-    B, R = origins.shape[0], origins.shape[1]
-    W = walls.shape[1]
     tiny = math.sqrt(np.finfo(np.float64).tiny)
-    ox = np.empty(R)
-    oy = np.empty(R)
-    dx = np.empty(R)
-    dy = np.empty(R)
-    best = np.empty(R)
+    R = ox.shape[0]
+    for r in range(R):
+        best[r] = max_range
+    for w in range(wf.shape[0]):
+        if not wmask[w]:
+            continue
+        cx, cy, c, s, hx, hy = wf[w, 0], wf[w, 1], wf[w, 2], wf[w, 3], wf[w, 4], wf[w, 5]
+        for r in range(R):
+            px, py = ox[r] - cx, oy[r] - cy
+            qx, qy = c * px + s * py, -s * px + c * py
+            ux, uy = c * dx[r] + s * dy[r], -s * dx[r] + c * dy[r]
+            par_x = abs(ux) < tiny
+            par_y = abs(uy) < tiny
+            ix = 1.0 / (1.0 if par_x else ux)
+            iy = 1.0 / (1.0 if par_y else uy)
+            a1, a2 = (-hx - qx) * ix, (hx - qx) * ix
+            b1, b2 = (-hy - qy) * iy, (hy - qy) * iy
+            in_x = abs(qx) <= hx
+            in_y = abs(qy) <= hy
+            lox = (-math.inf if in_x else math.inf) if par_x else min(a1, a2)
+            hix = (math.inf if in_x else -math.inf) if par_x else max(a1, a2)
+            loy = (-math.inf if in_y else math.inf) if par_y else min(b1, b2)
+            hiy = (math.inf if in_y else -math.inf) if par_y else max(b1, b2)
+            t_in = max(lox, loy)
+            t_out = min(hix, hiy)
+            t = max(t_in, 0.0)
+            hit = (t_in <= t_out) and (t_out >= 0.0) and (t <= max_range)
+            best[r] = min(best[r], t if hit else max_range)
+
+
+@njit(cache=True, fastmath=FAST)
+def box_rays_batch(boxes, ray_box, ray_angle, walls, mask, max_range, out):
+    """Rays fixed to boxes: ray r starts at the centre of box ``ray_box[r]`` at angle
+    ``ray_angle[r]`` in that box's frame (``blct.geometry.box_rays``)."""
+    B, R, nb, W = boxes.shape[0], ray_box.shape[0], boxes.shape[1], walls.shape[1]
+    cr, sr = np.cos(ray_angle), np.sin(ray_angle)
+    ox, oy, dx, dy = np.empty(R), np.empty(R), np.empty(R), np.empty(R)
+    bf, wf = np.empty((nb, 6)), np.empty((W, 6))
+    for b in range(B):
+        _frames(boxes[b], None, bf)
+        _frames(walls[b], mask[b], wf)
+        _box_ray_starts(bf, ray_box, cr, sr, ox, oy, dx, dy)
+        _cast_rays_env(ox, oy, dx, dy, wf, mask[b], max_range, out[b])
+
+
+@njit(cache=True, fastmath=FAST)
+def cast_rays_batch(origins, directions, walls, mask, max_range, out):
+    """:func:`blct.geometry.cast_rays` for ``(B, R, 2)`` rays and ``(B, W, 5)`` walls."""
+    B, R, W = origins.shape[0], origins.shape[1], walls.shape[1]
+    ox, oy, dx, dy = np.empty(R), np.empty(R), np.empty(R), np.empty(R)
+    wf = np.empty((W, 6))
     for b in range(B):
         for r in range(R):
-            ox[r] = origins[b, r, 0]
-            oy[r] = origins[b, r, 1]
-            dx[r] = directions[b, r, 0]
-            dy[r] = directions[b, r, 1]
-            best[r] = max_range
-        for w in range(W):
-            if not mask[b, w]:
-                continue
-            cx, cy = walls[b, w, 0], walls[b, w, 1]
-            c, s = math.cos(walls[b, w, 2]), math.sin(walls[b, w, 2])
-            hx, hy = walls[b, w, 3], walls[b, w, 4]
-            for r in range(R):
-                px, py = ox[r] - cx, oy[r] - cy
-                qx, qy = c * px + s * py, -s * px + c * py
-                ux, uy = c * dx[r] + s * dy[r], -s * dx[r] + c * dy[r]
-                par_x = abs(ux) < tiny
-                par_y = abs(uy) < tiny
-                ix = 1.0 / (1.0 if par_x else ux)
-                iy = 1.0 / (1.0 if par_y else uy)
-                a1, a2 = (-hx - qx) * ix, (hx - qx) * ix
-                b1, b2 = (-hy - qy) * iy, (hy - qy) * iy
-                in_x = abs(qx) <= hx
-                in_y = abs(qy) <= hy
-                lox = (-math.inf if in_x else math.inf) if par_x else min(a1, a2)
-                hix = (math.inf if in_x else -math.inf) if par_x else max(a1, a2)
-                loy = (-math.inf if in_y else math.inf) if par_y else min(b1, b2)
-                hiy = (math.inf if in_y else -math.inf) if par_y else max(b1, b2)
-                t_in = max(lox, loy)
-                t_out = min(hix, hiy)
-                t = max(t_in, 0.0)
-                hit = (t_in <= t_out) and (t_out >= 0.0) and (t <= max_range)
-                best[r] = min(best[r], t if hit else max_range)
-        for r in range(R):
-            out[b, r] = best[r]
+            ox[r], oy[r] = origins[b, r, 0], origins[b, r, 1]
+            dx[r], dy[r] = directions[b, r, 0], directions[b, r, 1]
+        _frames(walls[b], mask[b], wf)
+        _cast_rays_env(ox, oy, dx, dy, wf, mask[b], max_range, out[b])
+
+
+@njit(cache=True, fastmath=FAST)
+def _any_overlap_env(bf, wf, wmask):
+    """Whether any body frame of ``bf`` overlaps any valid wall frame (SAT depth > 0)."""
+    for k in range(bf.shape[0]):
+        for w in range(wf.shape[0]):
+            if wmask[w] and _sat_depth(bf[k], wf[w]) > 0.0:
+                return True
+    return False
 
 
 @njit(cache=True, fastmath=FAST)
@@ -209,15 +220,90 @@ def any_overlap_batch(bodies, walls, mask, out):
     for b in range(B):
         _frames(bodies[b], None, bf)
         _frames(walls[b], mask[b], wf)
-        hit = False
-        for k in range(nb):
-            for w in range(W):
-                if mask[b, w] and _sat_depth(bf[k], wf[w]) > 0.0:
-                    hit = True
+        out[b] = _any_overlap_env(bf, wf, mask[b])
+
+
+@njit(cache=True, fastmath=FAST)
+def wall_frames_batch(walls, mask, frames, corners):
+    """Frames ``(P, W, 6)`` and corners ``(P, W, 4, 2)`` of every valid wall: fixed for an
+    instance, so callers that step many times compute them once (masked rows untouched)."""
+    for p in range(walls.shape[0]):
+        _frames(walls[p], mask[p], frames[p])
+        for w in range(walls.shape[1]):
+            if mask[p, w]:
+                _corners(frames[p, w], corners[p, w])
+
+
+@njit(cache=True, fastmath=FAST)
+def _barrier_rows_env(bf, bc, wf, wcn, wmask, K, c, s, half_link, alpha, d_safe, dt,
+                      h_cap, far, G, h, dist, d_bw, exact, chosen, dc):
+    """Collision-barrier rows of one environment into ``G (3·K·3, 5)``, ``h``, ``dist``
+    (pre-filled with 0, ``h_cap``, ``far``), from body frames/corners ``bf``/``bc``, wall
+    frames/corners ``wf``/``wcn`` and the payload heading's ``(c, s)``. ``d_bw``,
+    ``exact`` (W,), ``chosen`` (K,), ``dc`` (4,) are scratch."""
+    W = wf.shape[0]
+    for k in range(3):
+        body = bf[k]
+        cbody = bc[k]
+        # The SAT gap is the exact distance when penetrating and a lower bound on it
+        # when separated, so vertex-edge distances are computed only for walls whose
+        # bound could still place them among the K nearest.
+        for w in range(W):
+            if wmask[w]:
+                depth = _sat_depth(body, wf[w])
+                d_bw[w] = -depth
+                exact[w] = depth > 0.0
+            else:
+                d_bw[w] = far
+                exact[w] = True
+        # The K nearest walls, ascending (ties: lower index first).
+        for kk in range(K):
+            while True:
+                best, arg = math.inf, -1
+                for w in range(W):
+                    taken = False
+                    for e in range(kk):
+                        if chosen[e] == w:
+                            taken = True
+                    if not taken and d_bw[w] < best:
+                        best, arg = d_bw[w], w
+                if arg < 0 or exact[arg]:
                     break
-            if hit:
-                break
-        out[b] = hit
+                d_bw[arg] = _separated_distance(body, wf[arg], cbody, wcn[arg])
+                exact[arg] = True
+            chosen[kk] = arg
+        for kk in range(K):
+            w = chosen[kk]
+            if w < 0 or not d_bw[w] < far / 2:
+                continue
+            wall = wf[w]
+            # (a) the two body corners closest to the wall (distances first, the normal
+            # only for the two kept).
+            cwall = wcn[w]
+            for i in range(4):
+                dc[i] = _point_box_dist(cbody[i, 0], cbody[i, 1], wall)
+            first, second = -1, -1
+            for i in range(4):
+                if first < 0 or dc[i] < dc[first]:
+                    second, first = first, i
+                elif second < 0 or dc[i] < dc[second]:
+                    second = i
+            row = (k * K + kk) * 3
+            for j in range(2):
+                i = first if j == 0 else second
+                px, py = cbody[i, 0], cbody[i, 1]
+                d, _, _, nx, ny = _point_box(px, py, wall)
+                _write_row(G, h, dist, row + j, k, d, px, py, nx, ny,
+                           body, c, s, half_link, alpha, d_safe, dt, h_cap)
+            # (b) the wall corner closest to the body, with its closest point on it.
+            best_d, best_i = math.inf, 0
+            for i in range(4):
+                d = _point_box_dist(cwall[i, 0], cwall[i, 1], body)
+                if d < best_d:
+                    best_d, best_i = d, i
+            d, bx, by, bnx, bny = _point_box(cwall[best_i, 0], cwall[best_i, 1], body)
+            _write_row(G, h, dist, row + 2, k, d, bx, by, -bnx, -bny,
+                       body, c, s, half_link, alpha, d_safe, dt, h_cap)
 
 
 @njit(cache=True, fastmath=FAST)
@@ -229,16 +315,11 @@ def collision_rows_batch(bodies, theta, walls, mask, K, half_link, alpha, d_safe
     (B, 3·K·3), pre-filled by the caller with 0, ``h_cap`` and ``far``.
     """
     B, W = bodies.shape[0], walls.shape[1]
-    d_bw = np.empty(W)
-    exact = np.empty(W, dtype=np.bool_)
-    chosen = np.empty(K, dtype=np.int64)
-    dc = np.empty(4)
-    bf = np.empty((3, 6))
-    wf = np.empty((W, 6))
-    bc = np.empty((3, 4, 2))  # corners, computed once per box
-    wcn = np.empty((W, 4, 2))
+    d_bw, exact = np.empty(W), np.empty(W, dtype=np.bool_)
+    chosen, dc = np.empty(K, dtype=np.int64), np.empty(4)
+    bf, wf = np.empty((3, 6)), np.empty((W, 6))
+    bc, wcn = np.empty((3, 4, 2)), np.empty((W, 4, 2))  # corners, once per box
     for b in range(B):
-        c, s = math.cos(theta[b]), math.sin(theta[b])
         _frames(bodies[b], None, bf)
         _frames(walls[b], mask[b], wf)
         for k in range(3):
@@ -246,119 +327,67 @@ def collision_rows_batch(bodies, theta, walls, mask, K, half_link, alpha, d_safe
         for w in range(W):
             if mask[b, w]:
                 _corners(wf[w], wcn[w])
-        for k in range(3):
-            body = bf[k]
-            cbody = bc[k]
-            # The SAT gap is the exact distance when penetrating and a lower bound on it
-            # when separated, so vertex-edge distances are computed only for walls whose
-            # bound could still place them among the K nearest.
-            for w in range(W):
-                if mask[b, w]:
-                    depth = _sat_depth(body, wf[w])
-                    d_bw[w] = -depth
-                    exact[w] = depth > 0.0
-                else:
-                    d_bw[w] = far
-                    exact[w] = True
-            # The K nearest walls, ascending (ties: lower index first).
-            for kk in range(K):
-                while True:
-                    best, arg = math.inf, -1
-                    for w in range(W):
-                        taken = False
-                        for e in range(kk):
-                            if chosen[e] == w:
-                                taken = True
-                        if not taken and d_bw[w] < best:
-                            best, arg = d_bw[w], w
-                    if arg < 0 or exact[arg]:
-                        break
-                    d_bw[arg] = _separated_distance(body, wf[arg], cbody, wcn[arg])
-                    exact[arg] = True
-                chosen[kk] = arg
-            for kk in range(K):
-                w = chosen[kk]
-                if w < 0 or not d_bw[w] < far / 2:
-                    continue
-                wall = wf[w]
-                # (a) the two body corners closest to the wall (distances first, the
-                # normal only for the two kept).
-                cwall = wcn[w]
-                for i in range(4):
-                    dc[i] = _point_box_dist(cbody[i, 0], cbody[i, 1], wall)
-                first, second = -1, -1
-                for i in range(4):
-                    if first < 0 or dc[i] < dc[first]:
-                        second, first = first, i
-                    elif second < 0 or dc[i] < dc[second]:
-                        second = i
-                row = (k * K + kk) * 3
-                for j in range(2):
-                    i = first if j == 0 else second
-                    px, py = cbody[i, 0], cbody[i, 1]
-                    d, _, _, nx, ny = _point_box(px, py, wall)
-                    _write_row(G, h, dist, b, row + j, k, d, px, py, nx, ny,
-                               body, c, s, half_link, alpha, d_safe, dt, h_cap)
-                # (b) the wall corner closest to the body, with its closest point on it.
-                best_d, best_i = math.inf, 0
-                for i in range(4):
-                    d = _point_box_dist(cwall[i, 0], cwall[i, 1], body)
-                    if d < best_d:
-                        best_d, best_i = d, i
-                d, bx, by, bnx, bny = _point_box(cwall[best_i, 0], cwall[best_i, 1], body)
-                _write_row(G, h, dist, b, row + 2, k, d, bx, by, -bnx, -bny,
-                           body, c, s, half_link, alpha, d_safe, dt, h_cap)
+        _barrier_rows_env(bf, bc, wf, wcn, mask[b], K, math.cos(theta[b]),
+                          math.sin(theta[b]), half_link, alpha, d_safe, dt, h_cap, far,
+                          G[b], h[b], dist[b], d_bw, exact, chosen, dc)
 
 
 @njit(cache=True, fastmath=FAST)
-def _write_row(G, h, dist, b, row, k, d, px, py, nx, ny, body, c, s, half_link, alpha,
+def _write_row(G, h, dist, row, k, d, px, py, nx, ny, body, c, s, half_link, alpha,
                d_safe, dt, h_cap):
     """One barrier row ``−coeff·z ≤ min(α(d − d_safe)/Δt, h_cap)`` in the payload frame."""
     npx, npy = c * nx + s * ny, -s * nx + c * ny
     wx, wy = px - body[0], py - body[1]
     rx, ry = c * wx + s * wy, -s * wx + c * wy
     spin = -npx * ry + npy * rx
-    G[b, row, 0] = -npx
-    G[b, row, 1] = -npy
+    G[row, 0] = -npx
+    G[row, 1] = -npy
     if k == 0:
-        G[b, row, 2] = -spin
+        G[row, 2] = -spin
     else:
         sign = 1.0 if k == 1 else -1.0
-        G[b, row, 2] = -npy * sign * half_link
-        G[b, row, 2 + k] = -spin
-    h[b, row] = min(alpha * (d - d_safe) / dt, h_cap)
-    dist[b, row] = d
+        G[row, 2] = -npy * sign * half_link
+        G[row, 2 + k] = -spin
+    h[row] = min(alpha * (d - d_safe) / dt, h_cap)
+    dist[row] = d
 
 
 @njit(cache=True, fastmath=FAST)
-def velocity_rows_batch(state, half_link, vx_max, vy_max, omega_max, omega_p_max, G, h):
-    """:func:`blct.lower_level.velocity_rows` into rows 0–13 of ``G (B, m, 5)``, ``h``.
+def _velocity_rows_env(st, half_link, vx_max, vy_max, omega_max, omega_p_max, G, h):
+    """:func:`blct.lower_level.velocity_rows` of one state ``st (5,)`` into rows 0–13.
 
     Robot k's own-frame forward/lateral velocity is ``e(ψ_k − θ)·D_k z`` /
     ``e⊥(ψ_k − θ)·D_k z`` with ``D_k z = (v_x, v_y + s_k (L/2) ω_p)``.
     """
-    for b in range(state.shape[0]):
-        th = state[b, 2]
-        for k in range(2):
-            sign = 1.0 if k == 0 else -1.0
-            rel = state[b, 3 + k] - th
-            c, s = math.cos(rel), math.sin(rel)
-            row = 4 * k
-            for j, (ex, ey, lim) in enumerate(((c, s, vx_max), (-s, c, vy_max))):
-                for flip in range(2):
-                    sg = 1.0 if flip == 0 else -1.0
-                    r = row + 2 * j + flip
-                    G[b, r, 0] = sg * ex
-                    G[b, r, 1] = sg * ey
-                    G[b, r, 2] = sg * ey * sign * half_link
-                    G[b, r, 3] = 0.0
-                    G[b, r, 4] = 0.0
-                    h[b, r] = lim
-        for j in range(3):
-            col = 3 + j if j < 2 else 2
+    th = st[2]
+    for k in range(2):
+        sign = 1.0 if k == 0 else -1.0
+        rel = st[3 + k] - th
+        c, s = math.cos(rel), math.sin(rel)
+        row = 4 * k
+        for j, (ex, ey, lim) in enumerate(((c, s, vx_max), (-s, c, vy_max))):
             for flip in range(2):
-                r = 8 + 2 * j + flip
-                for i in range(5):
-                    G[b, r, i] = 0.0
-                G[b, r, col] = 1.0 if flip == 0 else -1.0
-                h[b, r] = omega_max if j < 2 else omega_p_max
+                sg = 1.0 if flip == 0 else -1.0
+                r = row + 2 * j + flip
+                G[r, 0] = sg * ex
+                G[r, 1] = sg * ey
+                G[r, 2] = sg * ey * sign * half_link
+                G[r, 3] = 0.0
+                G[r, 4] = 0.0
+                h[r] = lim
+    for j in range(3):
+        col = 3 + j if j < 2 else 2
+        for flip in range(2):
+            r = 8 + 2 * j + flip
+            for i in range(5):
+                G[r, i] = 0.0
+            G[r, col] = 1.0 if flip == 0 else -1.0
+            h[r] = omega_max if j < 2 else omega_p_max
+
+
+@njit(cache=True, fastmath=FAST)
+def velocity_rows_batch(state, half_link, vx_max, vy_max, omega_max, omega_p_max, G, h):
+    """:func:`blct.lower_level.velocity_rows` into rows 0–13 of ``G (B, m, 5)``, ``h``."""
+    for b in range(state.shape[0]):
+        _velocity_rows_env(state[b], half_link, vx_max, vy_max, omega_max, omega_p_max,
+                           G[b], h[b])

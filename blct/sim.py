@@ -21,7 +21,7 @@ import torch
 from torch import Tensor
 
 from .config import SimParams
-from .geometry import any_overlap, box_box_distance, box_rays
+from .geometry import any_overlap, box_box_distance, box_rays, compiled_applies
 from .kinematics import (
     integrate,
     payload_twist_from_robots,
@@ -51,6 +51,10 @@ class DQCTSim:
         context: which lower level the context is for: ``"qp"`` (the QP's constraint rows,
             :func:`blct.lower_level.constraint_rows`) or ``"nls"`` (velocity rows, state
             and nearest walls, :func:`blct.lower_level_nls.nls_context`).
+        compiled: run step, observation and context as compiled per-environment kernels
+            (:mod:`blct.step_kernels`, same formulas in float64): ``None`` (default) on CPU
+            when numba is importable, ``False`` the batched torch path (the reference, and
+            the GPU path), ``True`` requires the kernels.
     """
 
     metadata_fps = 10
@@ -65,6 +69,7 @@ class DQCTSim:
         device: str | torch.device = "cpu",
         dtype: torch.dtype = torch.float32,
         context: str = "qp",
+        compiled: bool | None = None,
     ) -> None:
         if not isinstance(num_envs, int) or num_envs < 1:
             raise ValueError(f"num_envs must be a positive int, got {num_envs!r}")
@@ -97,6 +102,14 @@ class DQCTSim:
         self.path_length = z(N)
         self.prev_dist = z(N)
         self._stale = True
+        self._world = None
+        if compiled and dtype not in (torch.float32, torch.float64):
+            raise ValueError(f"compiled=True needs float32 or float64, got {dtype}")
+        if (dtype in (torch.float32, torch.float64)
+                and compiled_applies(compiled, self.state)):
+            from .step_kernels import CompiledWorld
+
+            self._world = CompiledWorld(self.pool, self.params, self.ray_dirs)
 
     # ------------------------------------------------------------------ set-up
     def _ray_directions(self) -> Tensor:
@@ -164,6 +177,9 @@ class DQCTSim:
             from .lower_level_nls import nls_context
 
             return nls_context(self.state, walls, mask, self.params)
+        if self._world is not None:
+            return self._world.observe_context(self.state, self.last_cmd, self.index,
+                                               observation=False)[1]
         return constraint_rows(self.state, walls, mask, self.params)
 
     def bodies(self) -> Tensor:
@@ -186,6 +202,9 @@ class DQCTSim:
 
         With ``envs`` (indices), only those environments' rows ``(len(envs), obs_dim)``.
         """
+        if self._world is not None:
+            return self._world.observe_context(self.state, self.last_cmd, self.index, envs,
+                                               context=False)[0]
         p = self.params
         st = self.state if envs is None else self.state[envs]
         index = self.index if envs is None else self.index[envs]
@@ -257,36 +276,23 @@ class DQCTSim:
     def step(self, action: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor, dict, dict[str, Any]]:
         action = self._check_action(action)
         p = self.params
-        z = self.saturate(action)
-        z_exec = self._track(z)
-        old_xy = self.state[:, :2]
-        self.state = integrate(self.state, z_exec, p.dt)
+        if self._world is not None:
+            z, moved, dist, success, collision, reward = self._advance_compiled(action)
+        else:
+            z, moved, dist, success, collision, reward = self._advance(action)
         self.last_cmd = z
         self.steps += 1
-        moved = (self.state[:, :2] - old_xy).norm(dim=-1)
         self.path_length += moved
-        dist = self.geodesic(self.state[:, :2], self.index)
-        to_goal = (self.goal() - self.state[:, :2]).norm(dim=-1)
-        success = to_goal <= p.goal_tolerance
-        collision = self.collided() & ~success
         truncated = (self.steps >= p.max_steps) & ~success & ~collision
         terminated = success | collision
-        v = robot_frame_velocities(self.state, z, p.team.link_length)
-        r = p.reward
-        reward = (
-            -r.time_penalty
-            + r.progress * (self.prev_dist - dist)
-            + r.forward_motion * (v[..., 0] - v[..., 1].abs()).sum(-1)
-            + r.success_bonus * success.to(self.dtype)
-            - r.collision_penalty * collision.to(self.dtype)
-        )
         self.prev_dist = dist
         self.ep_return += reward
         done = terminated | truncated
         info: dict[str, Any] = {}
+        envs = None
         if bool(done.any()):
-            final_obs = self.observe()
-            info["final_obs"] = final_obs
+            envs = done.nonzero().squeeze(-1)
+            final_rows = self.observe(envs)  # before those environments reset
             info["episode_metrics"] = {
                 "success": success.to(self.dtype),
                 "collision": collision.to(self.dtype),
@@ -297,13 +303,56 @@ class DQCTSim:
                 "path_length": self.path_length.clone(),
                 "instance": self.index.to(self.dtype),
             }
-            envs = done.nonzero().squeeze(-1)
             self._reset_envs(envs)
-            obs = final_obs.clone()  # only the reset environments' rows change
-            obs[envs] = self.observe(envs)
-        else:
-            obs = self.observe()
-        return obs, reward, terminated, truncated, self.context(), info
+        obs, context = self._observe_and_context()
+        if envs is not None:
+            final_obs = obs.clone()  # only the reset environments' rows differ
+            final_obs[envs] = final_rows
+            info["final_obs"] = final_obs
+        return obs, reward, terminated, truncated, context, info
+
+    def _advance(self, action: Tensor) -> tuple[Tensor, ...]:
+        """Saturate, execute, integrate and score in batched torch (the reference path).
+        Returns the saturated command, distance moved, geodesic distance, success,
+        collision and reward."""
+        p = self.params
+        z = self.saturate(action)
+        z_exec = self._track(z)
+        old_xy = self.state[:, :2]
+        self.state = integrate(self.state, z_exec, p.dt)
+        moved = (self.state[:, :2] - old_xy).norm(dim=-1)
+        dist = self.geodesic(self.state[:, :2], self.index)
+        to_goal = (self.goal() - self.state[:, :2]).norm(dim=-1)
+        success = to_goal <= p.goal_tolerance
+        collision = self.collided() & ~success
+        v = robot_frame_velocities(self.state, z, p.team.link_length)
+        r = p.reward
+        reward = (
+            -r.time_penalty
+            + r.progress * (self.prev_dist - dist)
+            + r.forward_motion * (v[..., 0] - v[..., 1].abs()).sum(-1)
+            + r.success_bonus * success.to(self.dtype)
+            - r.collision_penalty * collision.to(self.dtype)
+        )
+        return z, moved, dist, success, collision, reward
+
+    def _advance_compiled(self, action: Tensor) -> tuple[Tensor, ...]:
+        """:meth:`_advance` in one compiled pass (the locomotion model, when on, in torch)."""
+        p = self.params
+        tracking = p.tracking_tau > 0 or p.tracking_noise > 0
+        z_exec = None
+        if tracking:
+            action = self.saturate(action)
+            z_exec = self._track(action)
+        out = self._world.step(self.state, action, self.index, self.prev_dist, z_exec)
+        self.state = out["state"]
+        return (out["z"], out["moved"], out["dist"], out["success"], out["collision"],
+                out["reward"])
+
+    def _observe_and_context(self) -> tuple[Tensor, dict[str, Tensor]]:
+        if self._world is not None and self.context_kind == "qp":
+            return self._world.observe_context(self.state, self.last_cmd, self.index)
+        return self.observe(), self.context()
 
     def _check_action(self, action: Tensor) -> Tensor:
         if not isinstance(action, Tensor):

@@ -1,0 +1,294 @@
+"""The simulator's step as compiled per-environment code (numba): dynamics, reward,
+observation and the lower level's context in two passes over the batch.
+
+Why: with the geometry already compiled (:mod:`blct.kernels`), half of a batched torch
+step at N ≈ 10³ was still glue — dozens of small tensor operations for saturation,
+integration, geodesic lookups, frame changes, the reward and the concatenated
+observation, each a separate pass over memory with its own dispatch cost. Here each
+environment runs the *same formulas* as :mod:`blct.kinematics`, :meth:`DQCTSim.step`,
+:meth:`DQCTSim.observe` and :func:`blct.lower_level.constraint_rows` in scalar float64
+code, reading its instance's walls (frames and corners precomputed once per pool, since
+walls never move) and geodesic grid by index.
+
+:class:`CompiledWorld` holds those per-pool arrays and calls the kernels; the simulator
+uses it on CPUs when numba is importable and keeps the torch path (the reference these are
+tested against in ``tests/test_sim_compiled.py``) for GPUs and ``compiled=False``.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from .config import SimParams
+from .kernels import (
+    FAST,
+    _any_overlap_env,
+    _barrier_rows_env,
+    _box_ray_starts,
+    _cast_rays_env,
+    _corners,
+    _velocity_rows_env,
+    njit,
+    wall_frames_batch,
+)
+from .lower_level import FAR, H_CAP
+from .scenarios import LayoutBatch
+
+GEODESIC_EPS = 0.1  # m, central-difference step of the observed geodesic direction
+
+
+@njit(cache=True, fastmath=FAST)
+def _geodesic(field, ox, oy, resolution, x, y):
+    """Bilinear lookup of one grid, clamped to it (``scenarios.geodesic.geodesic_distance``)."""
+    h, w = field.shape
+    u = min(max((x - ox) / resolution, 0.0), w - 1.0)
+    v = min(max((y - oy) / resolution, 0.0), h - 1.0)
+    j0 = min(int(math.floor(u)), max(w - 2, 0))
+    i0 = min(int(math.floor(v)), max(h - 2, 0))
+    j1, i1 = min(j0 + 1, w - 1), min(i0 + 1, h - 1)
+    fu, fv = u - j0, v - i0
+    return (field[i0, j0] * (1.0 - fu) * (1.0 - fv) + field[i0, j1] * fu * (1.0 - fv)
+            + field[i1, j0] * (1.0 - fu) * fv + field[i1, j1] * fu * fv)
+
+
+@njit(cache=True, fastmath=FAST)
+def _team_frames(st, half_link, half_payload, half_robot, bf):
+    """Frames (cx, cy, cos, sin, hx, hy) of payload, robot 1, robot 2
+    (``kinematics.team_boxes``: robots at ``x_p ± (L/2) e(θ_p)``)."""
+    c, s = math.cos(st[2]), math.sin(st[2])
+    for k in range(3):
+        sign = 0.0 if k == 0 else (1.0 if k == 1 else -1.0)
+        heading = st[2] if k == 0 else st[2 + k]
+        bf[k, 0] = st[0] + sign * half_link * c
+        bf[k, 1] = st[1] + sign * half_link * s
+        bf[k, 2] = c if k == 0 else math.cos(heading)
+        bf[k, 3] = s if k == 0 else math.sin(heading)
+        half = half_payload if k == 0 else half_robot
+        bf[k, 4], bf[k, 5] = half[0], half[1]
+
+
+@njit(cache=True, fastmath=FAST)
+def _own_frame_velocity(st, z, k, half_link):
+    """Robot k's (forward, lateral) velocity in its own frame for command ``z``
+    (``kinematics.robot_frame_velocities``)."""
+    sign = 1.0 if k == 0 else -1.0
+    vx, vy = z[0], z[1] + sign * half_link * z[2]
+    rel = st[3 + k] - st[2]
+    c, s = math.cos(rel), math.sin(rel)
+    return c * vx + s * vy, -s * vx + c * vy
+
+
+@njit(cache=True, fastmath=FAST)
+def _wrap(a):
+    return math.atan2(math.sin(a), math.cos(a))
+
+
+@njit(cache=True, fastmath=FAST)
+def step_batch(state, action, z_exec, saturate, index, prev_dist,
+               frames, wall_mask, goal, fields, origins, resolution,
+               half_link, half_payload, half_robot, limits, dt, goal_tolerance, weights,
+               new_state, z_out, moved, dist, success, collision, reward):
+    """One step of every environment (:meth:`DQCTSim.step` before its bookkeeping).
+
+    ``saturate``: scale ``action`` uniformly into the limits (``kinematics.saturate``) and
+    execute it; otherwise ``action`` is the (already saturated) command and ``z_exec`` the
+    executed one (a locomotion model ran in between). ``limits`` = (v_x,max, v_y,max,
+    ω_max, ω_p,max); ``weights`` = (time, progress, forward motion, success, collision).
+    """
+    bf = np.empty((3, 6))
+    ze = np.empty(5)
+    for b in range(state.shape[0]):
+        st, p = state[b], index[b]
+        z = z_out[b]
+        for i in range(5):
+            z[i] = action[b, i]
+        if saturate:
+            ratio = max(abs(z[2]) / limits[3], max(abs(z[3]), abs(z[4])) / limits[2])
+            for k in range(2):
+                fwd, lat = _own_frame_velocity(st, z, k, half_link)
+                ratio = max(ratio, max(abs(fwd) / limits[0], abs(lat) / limits[1]))
+            ratio = max(ratio, 1.0)
+            for i in range(5):
+                z[i] = z[i] / ratio
+                ze[i] = z[i]
+        else:
+            for i in range(5):
+                ze[i] = z_exec[b, i]
+        # exact SE(2) integration of the payload twist, headings Euler (kinematics.integrate)
+        a = ze[2] * dt
+        if abs(a) < 1e-6:
+            s_over, c_over = 1.0 - a * a / 6.0, a / 2.0 - a * a * a / 24.0
+        else:
+            s_over, c_over = math.sin(a) / a, (1.0 - math.cos(a)) / a
+        dxb = dt * (s_over * ze[0] - c_over * ze[1])
+        dyb = dt * (c_over * ze[0] + s_over * ze[1])
+        c, s = math.cos(st[2]), math.sin(st[2])
+        ns = new_state[b]
+        ns[0] = st[0] + c * dxb - s * dyb
+        ns[1] = st[1] + s * dxb + c * dyb
+        ns[2] = _wrap(st[2] + a)
+        ns[3] = _wrap(st[3] + ze[3] * dt)
+        ns[4] = _wrap(st[4] + ze[4] * dt)
+        moved[b] = math.sqrt((ns[0] - st[0]) ** 2 + (ns[1] - st[1]) ** 2)
+        dist[b] = _geodesic(fields[p], origins[p, 0], origins[p, 1], resolution, ns[0], ns[1])
+        gx, gy = goal[p, 0] - ns[0], goal[p, 1] - ns[1]
+        success[b] = math.sqrt(gx * gx + gy * gy) <= goal_tolerance
+        _team_frames(ns, half_link, half_payload, half_robot, bf)
+        collision[b] = (not success[b]) and _any_overlap_env(bf, frames[p], wall_mask[p])
+        forward = 0.0
+        for k in range(2):
+            fwd, lat = _own_frame_velocity(ns, z, k, half_link)
+            forward += fwd - abs(lat)
+        reward[b] = (-weights[0] + weights[1] * (prev_dist[b] - dist[b]) + weights[2] * forward
+                     + (weights[3] if success[b] else 0.0)
+                     - (weights[4] if collision[b] else 0.0))
+
+
+@njit(cache=True, fastmath=FAST)
+def observe_context_batch(rows, state, last_cmd, index,
+                          frames, corners, wall_mask, goal, fields, origins, resolution,
+                          half_link, half_payload, half_robot, action_scale,
+                          ray_box, ray_cos, ray_sin, ray_range,
+                          limits, K, alpha, d_safe, dt, h_cap, far,
+                          obs, G, h):
+    """Observation row ``obs[j]`` (:meth:`DQCTSim.observe`) and lower-level context
+    ``G[j], h[j]`` (:func:`blct.lower_level.constraint_rows`) of environment ``rows[j]``.
+    An empty ``obs`` (0 rows) or ``G`` skips that part."""
+    want_obs, want_ctx = obs.shape[0] > 0, G.shape[0] > 0
+    W, R = frames.shape[1], ray_box.shape[0]
+    bf, bc = np.empty((3, 6)), np.empty((3, 4, 2))
+    ox, oy, dx, dy, ranges = np.empty(R), np.empty(R), np.empty(R), np.empty(R), np.empty(R)
+    d_bw, exact = np.empty(W), np.empty(W, dtype=np.bool_)
+    chosen, dc = np.empty(K, dtype=np.int64), np.empty(4)
+    dist_rows = np.empty(3 * K * 3)
+    look = np.empty(5)
+    for j in range(rows.shape[0]):
+        b = rows[j]
+        st, p = state[b], index[b]
+        _team_frames(st, half_link, half_payload, half_robot, bf)
+        c, s = bf[0, 2], bf[0, 3]
+        if want_obs:
+            o = obs[j]
+            gx, gy = goal[p, 0] - st[0], goal[p, 1] - st[1]
+            o[0] = (c * gx + s * gy) / 5.0
+            o[1] = (-s * gx + c * gy) / 5.0
+            for i in range(5):  # the point and its four neighbours (central differences)
+                ex = GEODESIC_EPS if i == 1 else (-GEODESIC_EPS if i == 2 else 0.0)
+                ey = GEODESIC_EPS if i == 3 else (-GEODESIC_EPS if i == 4 else 0.0)
+                look[i] = _geodesic(fields[p], origins[p, 0], origins[p, 1], resolution,
+                                    st[0] + ex, st[1] + ey)
+            o[2] = look[0] / 5.0
+            o[3], o[4] = c, s
+            g0, g1 = -(look[1] - look[2]), -(look[3] - look[4])
+            norm = max(math.sqrt(g0 * g0 + g1 * g1), 1e-6)
+            g0, g1 = g0 / norm, g1 / norm
+            o[5], o[6] = c * g0 + s * g1, -s * g0 + c * g1
+            for k in range(2):
+                rel = st[3 + k] - st[2]
+                o[7 + k], o[9 + k] = math.cos(rel), math.sin(rel)
+            for i in range(5):
+                o[11 + i] = last_cmd[b, i] / action_scale[i]
+            _box_ray_starts(bf, ray_box, ray_cos, ray_sin, ox, oy, dx, dy)
+            _cast_rays_env(ox, oy, dx, dy, frames[p], wall_mask[p], ray_range, ranges)
+            for r in range(R):
+                o[16 + r] = ranges[r] / ray_range
+        if want_ctx:
+            Gj, hj = G[j], h[j]
+            _velocity_rows_env(st, half_link, limits[0], limits[1], limits[2], limits[3],
+                               Gj, hj)
+            for r in range(14, Gj.shape[0]):
+                for i in range(5):
+                    Gj[r, i] = 0.0
+                hj[r] = h_cap
+            for k in range(3):
+                _corners(bf[k], bc[k])
+            _barrier_rows_env(bf, bc, frames[p], corners[p], wall_mask[p], K, c, s,
+                              half_link, alpha, d_safe, dt, h_cap, far, Gj[14:], hj[14:],
+                              dist_rows, d_bw, exact, chosen, dc)
+
+
+class CompiledWorld:
+    """A pool's walls, goals and grids as the arrays the kernels read, and the calls.
+
+    Built once per simulator (the pool is fixed); every method takes and returns torch
+    tensors (zero-copy views of the kernels' numpy outputs) of the simulator's dtype.
+    """
+
+    def __init__(self, pool: LayoutBatch, params: SimParams, ray_dirs: Tensor) -> None:
+        team, low = params.team, params.lower
+        self.params = params
+        self.dtype = pool.walls.dtype
+        walls = pool.walls.detach().to(torch.float64).contiguous().numpy()
+        self.wall_mask = pool.wall_mask.contiguous().numpy()
+        P, W = walls.shape[:2]
+        self.frames, self.corners = np.zeros((P, W, 6)), np.zeros((P, W, 4, 2))
+        wall_frames_batch(walls, self.wall_mask, self.frames, self.corners)
+        self.goal = pool.goal.detach().to(torch.float64).contiguous().numpy()
+        self.fields = pool.fields.detach().contiguous().numpy()
+        self.origins = pool.origins.detach().to(torch.float64).contiguous().numpy()
+        self.resolution = float(pool.resolution)
+        self.half_link = 0.5 * team.link_length
+        self.half_payload = np.array([0.5 * team.payload_length, 0.5 * team.payload_width])
+        self.half_robot = np.array([0.5 * team.robot_length, 0.5 * team.robot_width])
+        self.limits = np.array([team.vx_max, team.vy_max, team.omega_max,
+                                low.omega_payload_max])
+        self.action_scale = np.array(self.limits[[0, 1, 3, 2, 2]])  # (v_x, v_y, ω_p, ω₁, ω₂)
+        r = params.reward
+        self.weights = np.array([r.time_penalty, r.progress, r.forward_motion,
+                                 r.success_bonus, r.collision_penalty])
+        self.ray_box = ray_dirs[:, 0].long().contiguous().numpy()
+        angle = ray_dirs[:, 1].to(torch.float64).numpy()
+        self.ray_cos, self.ray_sin = np.cos(angle), np.sin(angle)
+        self.K = min(low.walls_per_body, W)
+        self.rows = 14 + 3 * self.K * 3  # as constraint_rows: K ≤ the walls there are
+        self.obs_dim = 16 + self.ray_box.shape[0]
+        self._np_dtype = walls.dtype if self.dtype == torch.float64 else np.float32
+
+    def step(self, state: Tensor, action: Tensor, index: Tensor, prev_dist: Tensor,
+             z_exec: Tensor | None = None) -> dict[str, Tensor]:
+        """Saturate (unless ``z_exec`` is given: then ``action`` is the saturated command
+        and ``z_exec`` what was executed), integrate, score. Returns ``state``, ``z`` (the
+        command, saturated), ``moved``, ``dist``, ``success``, ``collision``, ``reward``."""
+        p = self.params
+        N = state.shape[0]
+        f64 = lambda x: x.detach().to(torch.float64).contiguous().numpy()  # noqa: E731
+        out = {"state": np.empty((N, 5)), "z": np.empty((N, 5)), "moved": np.empty(N),
+               "dist": np.empty(N), "success": np.empty(N, np.bool_),
+               "collision": np.empty(N, np.bool_), "reward": np.empty(N)}
+        a = f64(action)
+        step_batch(f64(state), a, a if z_exec is None else f64(z_exec), z_exec is None,
+                   index.contiguous().numpy(), f64(prev_dist), self.frames, self.wall_mask,
+                   self.goal, self.fields, self.origins, self.resolution, self.half_link,
+                   self.half_payload, self.half_robot, self.limits, p.dt, p.goal_tolerance,
+                   self.weights, out["state"], out["z"], out["moved"], out["dist"],
+                   out["success"], out["collision"], out["reward"])
+        return {k: torch.from_numpy(v) if v.dtype == np.bool_ else
+                torch.from_numpy(v).to(self.dtype) for k, v in out.items()}
+
+    def observe_context(self, state: Tensor, last_cmd: Tensor, index: Tensor,
+                        rows: Tensor | None = None, observation: bool = True,
+                        context: bool = True) -> tuple[Tensor | None, dict[str, Tensor] | None]:
+        """Observations ``(n, obs_dim)`` and/or the context ``{"G", "h"}`` of environments
+        ``rows`` (all by default)."""
+        low = self.params.lower
+        rows_np = (np.arange(state.shape[0]) if rows is None
+                   else rows.to(torch.long).contiguous().numpy())
+        n = rows_np.shape[0]
+        dt = self._np_dtype
+        obs = np.empty((n if observation else 0, self.obs_dim), dt)
+        G = np.empty((n if context else 0, self.rows, 5), dt)
+        h = np.empty((n if context else 0, self.rows), dt)
+        observe_context_batch(
+            rows_np, state.detach().to(torch.float64).contiguous().numpy(),
+            last_cmd.detach().to(torch.float64).contiguous().numpy(),
+            index.contiguous().numpy(), self.frames, self.corners, self.wall_mask, self.goal,
+            self.fields, self.origins, self.resolution, self.half_link, self.half_payload,
+            self.half_robot, self.action_scale, self.ray_box, self.ray_cos, self.ray_sin,
+            self.params.ray_range, self.limits, self.K, low.alpha, low.d_safe,
+            self.params.dt, H_CAP, FAR, obs, G, h)
+        return (torch.from_numpy(obs) if observation else None,
+                {"G": torch.from_numpy(G), "h": torch.from_numpy(h)} if context else None)
