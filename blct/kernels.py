@@ -112,14 +112,36 @@ def _corners(f, out):
 
 
 @njit(cache=True, fastmath=FAST)
-def _separated_distance(a, b, ca, cb):
-    """Distance of two non-penetrating boxes (corners ``ca``, ``cb``): the least of the 8
-    vertex-edge distances."""
+def _corner_distances(body, wall, cbody, cwall, out):
+    """The 8 signed vertex-edge distances of two boxes (frames and corners): ``out[i]``
+    body corner i to the wall, ``out[4 + i]`` wall corner i to the body."""
+    for i in range(4):
+        out[i] = _point_box_dist(cbody[i, 0], cbody[i, 1], wall)
+        out[4 + i] = _point_box_dist(cwall[i, 0], cwall[i, 1], body)
+
+
+@njit(cache=True, fastmath=FAST)
+def _point_box_sq_outside(px, py, f):
+    """Squared distance of a point outside (or on) a box frame, 0 inside: branch-free."""
+    dx, dy = px - f[0], py - f[1]
+    qx, qy = f[2] * dx + f[3] * dy, -f[3] * dx + f[2] * dy
+    rx = max(abs(qx) - f[4], 0.0)
+    ry = max(abs(qy) - f[5], 0.0)
+    return rx * rx + ry * ry
+
+
+@njit(cache=True, fastmath=FAST)
+def _separated_distance(body, wall, cbody, cwall, out):
+    """Distance of two boxes that do not penetrate: the least of their 8 vertex-edge
+    distances, by squares (one square root). ``out`` gets the 8 squared distances
+    (layout of :func:`_corner_distances`; same order, so the witnesses reuse them)."""
     best = math.inf
     for i in range(4):
-        best = min(best, _point_box_dist(ca[i, 0], ca[i, 1], b))
-        best = min(best, _point_box_dist(cb[i, 0], cb[i, 1], a))
-    return best
+        out[i] = _point_box_sq_outside(cbody[i, 0], cbody[i, 1], wall)
+        out[4 + i] = _point_box_sq_outside(cwall[i, 0], cwall[i, 1], body)
+    for i in range(8):
+        best = min(best, out[i])
+    return math.sqrt(best)
 
 
 @njit(cache=True, fastmath=FAST)
@@ -236,11 +258,11 @@ def wall_frames_batch(walls, mask, frames, corners):
 
 @njit(cache=True, fastmath=FAST)
 def _barrier_rows_env(bf, bc, wf, wcn, wmask, K, c, s, half_link, alpha, d_safe, dt,
-                      h_cap, far, G, h, dist, d_bw, exact, chosen, dc):
+                      h_cap, far, G, h, dist, d_bw, exact, known, chosen, cd):
     """Collision-barrier rows of one environment into ``G (3·K·3, 5)``, ``h``, ``dist``
     (pre-filled with 0, ``h_cap``, ``far``), from body frames/corners ``bf``/``bc``, wall
     frames/corners ``wf``/``wcn`` and the payload heading's ``(c, s)``. ``d_bw``,
-    ``exact`` (W,), ``chosen`` (K,), ``dc`` (4,) are scratch."""
+    ``exact``, ``known`` (W,), ``chosen`` (K,), ``cd`` (W, 8) are scratch."""
     W = wf.shape[0]
     for k in range(3):
         body = bf[k]
@@ -256,6 +278,7 @@ def _barrier_rows_env(bf, bc, wf, wcn, wmask, K, c, s, half_link, alpha, d_safe,
             else:
                 d_bw[w] = far
                 exact[w] = True
+            known[w] = False  # whether cd[w] holds this body's (squared) corner distances
         # The K nearest walls, ascending (ties: lower index first).
         for kk in range(K):
             while True:
@@ -269,19 +292,18 @@ def _barrier_rows_env(bf, bc, wf, wcn, wmask, K, c, s, half_link, alpha, d_safe,
                         best, arg = d_bw[w], w
                 if arg < 0 or exact[arg]:
                     break
-                d_bw[arg] = _separated_distance(body, wf[arg], cbody, wcn[arg])
-                exact[arg] = True
+                d_bw[arg] = _separated_distance(body, wf[arg], cbody, wcn[arg], cd[arg])
+                exact[arg] = known[arg] = True
             chosen[kk] = arg
         for kk in range(K):
             w = chosen[kk]
             if w < 0 or not d_bw[w] < far / 2:
                 continue
-            wall = wf[w]
+            wall, cwall, dc = wf[w], wcn[w], cd[w]
+            if not known[w]:  # a penetrating wall: exact from SAT, corners not yet
+                _corner_distances(body, wall, cbody, cwall, dc)
             # (a) the two body corners closest to the wall (distances first, the normal
             # only for the two kept).
-            cwall = wcn[w]
-            for i in range(4):
-                dc[i] = _point_box_dist(cbody[i, 0], cbody[i, 1], wall)
             first, second = -1, -1
             for i in range(4):
                 if first < 0 or dc[i] < dc[first]:
@@ -298,9 +320,8 @@ def _barrier_rows_env(bf, bc, wf, wcn, wmask, K, c, s, half_link, alpha, d_safe,
             # (b) the wall corner closest to the body, with its closest point on it.
             best_d, best_i = math.inf, 0
             for i in range(4):
-                d = _point_box_dist(cwall[i, 0], cwall[i, 1], body)
-                if d < best_d:
-                    best_d, best_i = d, i
+                if dc[4 + i] < best_d:
+                    best_d, best_i = dc[4 + i], i
             d, bx, by, bnx, bny = _point_box(cwall[best_i, 0], cwall[best_i, 1], body)
             _write_row(G, h, dist, row + 2, k, d, bx, by, -bnx, -bny,
                        body, c, s, half_link, alpha, d_safe, dt, h_cap)
@@ -315,8 +336,8 @@ def collision_rows_batch(bodies, theta, walls, mask, K, half_link, alpha, d_safe
     (B, 3·K·3), pre-filled by the caller with 0, ``h_cap`` and ``far``.
     """
     B, W = bodies.shape[0], walls.shape[1]
-    d_bw, exact = np.empty(W), np.empty(W, dtype=np.bool_)
-    chosen, dc = np.empty(K, dtype=np.int64), np.empty(4)
+    d_bw, exact, known = np.empty(W), np.empty(W, np.bool_), np.empty(W, np.bool_)
+    chosen, cd = np.empty(K, dtype=np.int64), np.empty((W, 8))
     bf, wf = np.empty((3, 6)), np.empty((W, 6))
     bc, wcn = np.empty((3, 4, 2)), np.empty((W, 4, 2))  # corners, once per box
     for b in range(B):
@@ -329,7 +350,7 @@ def collision_rows_batch(bodies, theta, walls, mask, K, half_link, alpha, d_safe
                 _corners(wf[w], wcn[w])
         _barrier_rows_env(bf, bc, wf, wcn, mask[b], K, math.cos(theta[b]),
                           math.sin(theta[b]), half_link, alpha, d_safe, dt, h_cap, far,
-                          G[b], h[b], dist[b], d_bw, exact, chosen, dc)
+                          G[b], h[b], dist[b], d_bw, exact, known, chosen, cd)
 
 
 @njit(cache=True, fastmath=FAST)

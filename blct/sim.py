@@ -271,7 +271,7 @@ class DQCTSim:
         if seed is not None:
             self.generator.manual_seed(seed)
         self._reset_envs(torch.arange(self.num_envs, device=self.device))
-        return self.observe(), self.context()
+        return self._observe_and_context()
 
     def step(self, action: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor, dict, dict[str, Any]]:
         action = self._check_action(action)
