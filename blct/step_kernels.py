@@ -24,6 +24,7 @@ import torch
 from torch import Tensor
 
 from .config import SimParams
+from .geometry import float64_numpy
 from .kernels import (
     FAST,
     _any_overlap_env,
@@ -162,8 +163,8 @@ def observe_context_batch(rows, state, last_cmd, index,
     W, R = frames.shape[1], ray_box.shape[0]
     bf, bc = np.empty((3, 6)), np.empty((3, 4, 2))
     ox, oy, dx, dy, ranges = np.empty(R), np.empty(R), np.empty(R), np.empty(R), np.empty(R)
-    d_bw, exact = np.empty(W), np.empty(W, dtype=np.bool_)
-    chosen, dc = np.empty(K, dtype=np.int64), np.empty(4)
+    d_bw, exact, known = np.empty(W), np.empty(W, np.bool_), np.empty(W, np.bool_)
+    chosen, cd = np.empty(K, dtype=np.int64), np.empty((W, 8))
     dist_rows = np.empty(3 * K * 3)
     look = np.empty(5)
     for j in range(rows.shape[0]):
@@ -208,7 +209,7 @@ def observe_context_batch(rows, state, last_cmd, index,
                 _corners(bf[k], bc[k])
             _barrier_rows_env(bf, bc, frames[p], corners[p], wall_mask[p], K, c, s,
                               half_link, alpha, d_safe, dt, h_cap, far, Gj[14:], hj[14:],
-                              dist_rows, d_bw, exact, chosen, dc)
+                              dist_rows, d_bw, exact, known, chosen, cd)
 
 
 class CompiledWorld:
@@ -222,14 +223,14 @@ class CompiledWorld:
         team, low = params.team, params.lower
         self.params = params
         self.dtype = pool.walls.dtype
-        walls = pool.walls.detach().to(torch.float64).contiguous().numpy()
+        walls = float64_numpy(pool.walls)
         self.wall_mask = pool.wall_mask.contiguous().numpy()
         P, W = walls.shape[:2]
         self.frames, self.corners = np.zeros((P, W, 6)), np.zeros((P, W, 4, 2))
         wall_frames_batch(walls, self.wall_mask, self.frames, self.corners)
-        self.goal = pool.goal.detach().to(torch.float64).contiguous().numpy()
-        self.fields = pool.fields.detach().contiguous().numpy()
-        self.origins = pool.origins.detach().to(torch.float64).contiguous().numpy()
+        self.goal = float64_numpy(pool.goal)
+        self.fields = pool.fields.detach().contiguous().numpy()  # read in their own dtype
+        self.origins = float64_numpy(pool.origins)
         self.resolution = float(pool.resolution)
         self.half_link = 0.5 * team.link_length
         self.half_payload = np.array([0.5 * team.payload_length, 0.5 * team.payload_width])
@@ -241,12 +242,12 @@ class CompiledWorld:
         self.weights = np.array([r.time_penalty, r.progress, r.forward_motion,
                                  r.success_bonus, r.collision_penalty])
         self.ray_box = ray_dirs[:, 0].long().contiguous().numpy()
-        angle = ray_dirs[:, 1].to(torch.float64).numpy()
+        angle = float64_numpy(ray_dirs[:, 1])
         self.ray_cos, self.ray_sin = np.cos(angle), np.sin(angle)
         self.K = min(low.walls_per_body, W)
         self.rows = 14 + 3 * self.K * 3  # as constraint_rows: K ≤ the walls there are
         self.obs_dim = 16 + self.ray_box.shape[0]
-        self._np_dtype = walls.dtype if self.dtype == torch.float64 else np.float32
+        self._np_dtype = {torch.float32: np.float32, torch.float64: np.float64}[self.dtype]
 
     def step(self, state: Tensor, action: Tensor, index: Tensor, prev_dist: Tensor,
              z_exec: Tensor | None = None) -> dict[str, Tensor]:
@@ -255,17 +256,16 @@ class CompiledWorld:
         command, saturated), ``moved``, ``dist``, ``success``, ``collision``, ``reward``."""
         p = self.params
         N = state.shape[0]
-        f64 = lambda x: x.detach().to(torch.float64).contiguous().numpy()  # noqa: E731
         out = {"state": np.empty((N, 5)), "z": np.empty((N, 5)), "moved": np.empty(N),
                "dist": np.empty(N), "success": np.empty(N, np.bool_),
                "collision": np.empty(N, np.bool_), "reward": np.empty(N)}
-        a = f64(action)
-        step_batch(f64(state), a, a if z_exec is None else f64(z_exec), z_exec is None,
-                   index.contiguous().numpy(), f64(prev_dist), self.frames, self.wall_mask,
-                   self.goal, self.fields, self.origins, self.resolution, self.half_link,
-                   self.half_payload, self.half_robot, self.limits, p.dt, p.goal_tolerance,
-                   self.weights, out["state"], out["z"], out["moved"], out["dist"],
-                   out["success"], out["collision"], out["reward"])
+        a = float64_numpy(action)
+        step_batch(float64_numpy(state), a, a if z_exec is None else float64_numpy(z_exec),
+                   z_exec is None, index.contiguous().numpy(), float64_numpy(prev_dist),
+                   self.frames, self.wall_mask, self.goal, self.fields, self.origins,
+                   self.resolution, self.half_link, self.half_payload, self.half_robot,
+                   self.limits, p.dt, p.goal_tolerance, self.weights, out["state"], out["z"],
+                   out["moved"], out["dist"], out["success"], out["collision"], out["reward"])
         return {k: torch.from_numpy(v) if v.dtype == np.bool_ else
                 torch.from_numpy(v).to(self.dtype) for k, v in out.items()}
 
@@ -283,12 +283,10 @@ class CompiledWorld:
         G = np.empty((n if context else 0, self.rows, 5), dt)
         h = np.empty((n if context else 0, self.rows), dt)
         observe_context_batch(
-            rows_np, state.detach().to(torch.float64).contiguous().numpy(),
-            last_cmd.detach().to(torch.float64).contiguous().numpy(),
-            index.contiguous().numpy(), self.frames, self.corners, self.wall_mask, self.goal,
-            self.fields, self.origins, self.resolution, self.half_link, self.half_payload,
-            self.half_robot, self.action_scale, self.ray_box, self.ray_cos, self.ray_sin,
-            self.params.ray_range, self.limits, self.K, low.alpha, low.d_safe,
-            self.params.dt, H_CAP, FAR, obs, G, h)
+            rows_np, float64_numpy(state), float64_numpy(last_cmd), index.contiguous().numpy(),
+            self.frames, self.corners, self.wall_mask, self.goal, self.fields, self.origins,
+            self.resolution, self.half_link, self.half_payload, self.half_robot,
+            self.action_scale, self.ray_box, self.ray_cos, self.ray_sin, self.params.ray_range,
+            self.limits, self.K, low.alpha, low.d_safe, self.params.dt, H_CAP, FAR, obs, G, h)
         return (torch.from_numpy(obs) if observation else None,
                 {"G": torch.from_numpy(G), "h": torch.from_numpy(h)} if context else None)
