@@ -146,6 +146,12 @@ class DQCTSim:
         they change only when an environment draws a new instance.
         """
         if envs is None or self._stale:
+            if self.index.numel() and not (0 <= int(self.index.min())
+                                           and int(self.index.max()) < len(self.pool)):
+                raise ValueError(
+                    f"instance indices {int(self.index.min())}..{int(self.index.max())} are "
+                    f"out of range for this pool of {len(self.pool)} (a state from another "
+                    "pool? call reset() first)")
             self._stale = False
             self._walls = self.pool.walls[self.index]
             self._wall_mask = self.pool.wall_mask[self.index]
@@ -178,6 +184,7 @@ class DQCTSim:
 
             return nls_context(self.state, walls, mask, self.params)
         if self._world is not None:
+            self._check_instances()
             return self._world.observe_context(self.state, self.last_cmd, self.index,
                                                observation=False)[1]
         return constraint_rows(self.state, walls, mask, self.params)
@@ -203,6 +210,7 @@ class DQCTSim:
         With ``envs`` (indices), only those environments' rows ``(len(envs), obs_dim)``.
         """
         if self._world is not None:
+            self._check_instances()
             return self._world.observe_context(self.state, self.last_cmd, self.index, envs,
                                                context=False)[0]
         p = self.params
@@ -275,6 +283,7 @@ class DQCTSim:
 
     def step(self, action: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor, dict, dict[str, Any]]:
         action = self._check_action(action)
+        self._check_instances()
         p = self.params
         if self._world is not None:
             z, moved, dist, success, collision, reward = self._advance_compiled(action)
@@ -349,8 +358,15 @@ class DQCTSim:
         return (out["z"], out["moved"], out["dist"], out["success"], out["collision"],
                 out["reward"])
 
+    def _check_instances(self) -> None:
+        """Validate a restored state's instance indices once, by rebuilding the caches,
+        before anything indexes the pool (the compiled kernels have no bounds checks)."""
+        if self._stale:
+            self._refresh_instances()
+
     def _observe_and_context(self) -> tuple[Tensor, dict[str, Tensor]]:
         if self._world is not None and self.context_kind == "qp":
+            self._check_instances()
             return self._world.observe_context(self.state, self.last_cmd, self.index)
         return self.observe(), self.context()
 

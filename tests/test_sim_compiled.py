@@ -123,3 +123,19 @@ def test_success_at_the_goal_matches() -> None:
     _close(r_f, r_r, 1e-9, "reward with the success bonus")
     _close(i_f["final_obs"], i_r["final_obs"], 1e-9, "final observation")
     _close(o_f, o_r, 1e-9, "observation after the reset")
+
+
+@pytest.mark.parametrize("compiled", [False, True])
+def test_state_from_a_larger_pool_is_refused_until_reset(compiled: bool) -> None:
+    """The kernels index the pool without bounds checks: a restored state whose instance
+    indices do not fit this pool must raise, on both paths, and reset() must recover."""
+    big = DQCTSim(scenarios.stack(scenarios.training_pool("left", 12)), 8, seed=0)
+    big.reset(seed=0)
+    big.index[:] = torch.arange(4, 12)
+    small = DQCTSim(scenarios.stack(scenarios.training_pool("left", 3)), 8, seed=0,
+                    compiled=compiled)
+    small.load_state_dict(big.state_dict())
+    with pytest.raises(ValueError, match="out of range for this pool of 3"):
+        small.step(torch.zeros(8, 5))
+    obs, _ = small.reset(seed=1)
+    assert torch.isfinite(obs).all() and int(small.index.max()) < 3
