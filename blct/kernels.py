@@ -11,6 +11,11 @@ The torch implementations stay the reference (they are tested against shapely, a
 kernels against them in ``tests/test_sim_kernels.py``) and run wherever these do not: on
 GPUs, when gradients are needed, or without numba. Ties (equal distances) are broken
 towards the lower index, like a stable sort.
+
+Layout: each ``*_batch`` kernel is a loop over environments around a per-environment
+helper (``_cast_rays_env``, ``_any_overlap_env``, ``_barrier_rows_env``,
+``_velocity_rows_env``) that takes box *frames* ``(cx, cy, cos, sin, hx, hy)`` and corners,
+so :mod:`blct.step_kernels` calls the same helpers on frames it computed once.
 """
 
 from __future__ import annotations
