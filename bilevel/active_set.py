@@ -35,7 +35,7 @@ import math
 
 import numpy as np
 
-from .kernels import njit
+from .kernels import njit, prange
 
 FAST = {"nsz", "arcp", "contract", "reassoc"}  # no nnan/ninf: inf and NaN tests stay exact
 
@@ -130,9 +130,9 @@ def _abs_dot(g, z, n):
 
 
 @njit(cache=True, fastmath=FAST)
-def solve_batch(Q, q, G, h, feas_tol, max_steps, z_out, lam_out, active_out, steps_out,
-                status_out, res_out, L_out, WA_out, R_out, k_out, order_out):
-    """Dual active-set solve of every instance; see the module docstring.
+def _solve_range(lo, hi, Q, q, G, h, feas_tol, max_steps, z_out, lam_out, active_out,
+                 steps_out, status_out, res_out, L_out, WA_out, R_out, k_out, order_out):
+    """Dual active-set solve of instances ``lo..hi−1``; see the module docstring.
 
     Besides the solution it writes, per instance, the primal and dual residuals
     (``res_out``) and the factors the adjoint reuses: L, the k working rows W_A in
@@ -166,7 +166,7 @@ def solve_batch(Q, q, G, h, feas_tol, max_steps, z_out, lam_out, active_out, ste
     q_pd = True
     if shared_q:
         q_pd = _cholesky_strict(Q[0], L, Li, n)
-    for b in range(B):
+    for b in range(lo, hi):
         Qb = Q[0] if shared_q else Q[b]
         qb, Gb, hb = q[b], G[b], h[b]
         for j in range(m):
@@ -403,9 +403,10 @@ def _kkt_solve(L, Li, WA, k, n, R, Ri, r_top, r_bot, x_u, x_w, g_hat, t, tmp, v)
 
 
 @njit(cache=True, fastmath=FAST)
-def adjoint_batch(Q, G, z, lam, binding, violated, rho, use, factored, L_f, WA_f, R_f, k_f,
-                  order_f, grad_z, delta, refine, dQ, dq, dG, dh):
-    """Gradients of ``Σ grad_z · z*`` w.r.t. (Q, q, G, h) (outputs zero-initialised).
+def _adjoint_range(lo, hi, Q, G, z, lam, binding, violated, rho, use, factored, L_f, WA_f,
+                   R_f, k_f, order_f, grad_z, delta, refine, dQ, dq, dG, dh):
+    """Gradients of ``Σ grad_z · z*`` w.r.t. (Q, q, G, h) for instances ``lo..hi−1``
+    (outputs zero-initialised).
 
     Per instance: ``[u; w] = K⁻¹ [grad_z; 0]`` on the binding rows, then
     ``dq = −u``, ``dQ = −½(u zᵀ + z uᵀ)``, ``dG_j = −(λ_j u + w_j z)`` and ``dh_j = w_j`` on
@@ -415,7 +416,6 @@ def adjoint_batch(Q, G, z, lam, binding, violated, rho, use, factored, L_f, WA_f
     point solutions, possibly degenerate binding sets) are factorised here with the
     ``δ`` regularisation and ``refine`` steps of iterative refinement, like the torch path.
     """
-    B = G.shape[0]
     m = G.shape[1]
     n = G.shape[2]
     L = np.zeros((n, n))
@@ -436,7 +436,7 @@ def adjoint_batch(Q, G, z, lam, binding, violated, rho, use, factored, L_f, WA_f
     r_bot = np.zeros(m)
     t = np.empty(m)
     tmp = np.empty(m)
-    for b in range(B):
+    for b in range(lo, hi):
         if not use[b]:
             continue
         Qb, Gb, zb, gb = Q[b], G[b], z[b], grad_z[b]
@@ -515,3 +515,31 @@ def adjoint_batch(Q, G, z, lam, binding, violated, rho, use, factored, L_f, WA_f
                 if violated[b, j]:
                     for i in range(n):
                         dG[b, j, i] -= rho[b] * u[i]
+
+
+# Entry points: the same per-instance code on one thread, or over contiguous chunks of the
+# batch on ``chunks`` threads (bit-identical results; see bilevel.kernels.launch).
+@njit(cache=True, fastmath=FAST)
+def solve_batch(Q, q, G, *args):
+    """:func:`_solve_range` over the whole batch."""
+    _solve_range(0, G.shape[0], Q, q, G, *args)
+
+
+@njit(cache=True, fastmath=FAST, parallel=True)
+def solve_batch_parallel(chunks, Q, q, G, *args):
+    n = G.shape[0]
+    for c in prange(chunks):
+        _solve_range(c * n // chunks, (c + 1) * n // chunks, Q, q, G, *args)
+
+
+@njit(cache=True, fastmath=FAST)
+def adjoint_batch(Q, G, *args):
+    """:func:`_adjoint_range` over the whole batch."""
+    _adjoint_range(0, G.shape[0], Q, G, *args)
+
+
+@njit(cache=True, fastmath=FAST, parallel=True)
+def adjoint_batch_parallel(chunks, Q, G, *args):
+    n = G.shape[0]
+    for c in prange(chunks):
+        _adjoint_range(c * n // chunks, (c + 1) * n // chunks, Q, G, *args)

@@ -18,17 +18,52 @@ import math
 import numpy as np
 
 try:
-    from numba import njit
+    import numba
+    from numba import njit, prange
 
     AVAILABLE = True
 except ImportError:  # pragma: no cover - numba is a dependency; keep working without it
     AVAILABLE = False
+    prange = range
 
     def njit(*args, **kwargs):  # type: ignore[no-redef]
         def wrap(fn):
             return fn
 
         return wrap
+
+# Below this many instances per thread a batch kernel runs on one thread: splitting would
+# cost more in thread wake-ups than it saves (and single environments never start a pool).
+MIN_PER_THREAD = 128
+
+
+def kernel_threads(n: int) -> int:
+    """Threads for a compiled batch kernel over ``n`` instances.
+
+    Follows ``torch.get_num_threads()``, so one setting governs torch and the kernels (and
+    benchmarks at "1 thread" are single-threaded throughout), capped by numba's pool and
+    by ``n / MIN_PER_THREAD``. Sets numba's thread count when more than one is used.
+    """
+    if not AVAILABLE:
+        return 1
+    import torch
+
+    threads = min(torch.get_num_threads(), numba.config.NUMBA_NUM_THREADS,
+                  n // MIN_PER_THREAD)
+    if threads <= 1:
+        return 1
+    numba.set_num_threads(threads)
+    return threads
+
+
+def launch(serial, parallel, n: int, *args) -> None:
+    """Run ``serial(*args)`` or, with more than one :func:`kernel_threads`,
+    ``parallel(threads, *args)`` (the same per-instance code over contiguous chunks)."""
+    threads = kernel_threads(n)
+    if threads > 1:
+        parallel(threads, *args)
+    else:
+        serial(*args)
 
 
 @njit(cache=True)

@@ -51,6 +51,7 @@ import torch
 from torch import Tensor
 
 from .info import FAILED, RELAXED, SOLVED, QPInfo
+from .kernels import launch
 from .qp import QP
 
 
@@ -478,9 +479,9 @@ def _solve_active_set(qp: QP, opt: NativeOptions) -> NativeSolution:
                               np.empty(B, dtype=np.bool_))
     # A Q shared by the batch (an expanded view) is passed once and factorised once.
     Q_np = _numpy(Q[:1]) if B > 1 and Q.stride(0) == 0 else _numpy(Q)
-    active_set.solve_batch(Q_np, _numpy(q), _numpy(G), _numpy(h), opt.active_set_tol,
-                           3 * (m + n), z, lam, act, steps, code, res, factors.L, factors.WA,
-                           factors.R, factors.k, factors.order)
+    launch(active_set.solve_batch, active_set.solve_batch_parallel, B, Q_np, _numpy(q),
+           _numpy(G), _numpy(h), opt.active_set_tol, 3 * (m + n), z, lam, act, steps, code,
+           res, factors.L, factors.WA, factors.R, factors.k, factors.order)
     certified = code == active_set.CERTIFIED
     factors.valid[:] = certified
     zt, lamt = torch.from_numpy(z), torch.from_numpy(lam)
@@ -756,9 +757,10 @@ def _compiled_backward(
         empty = np.zeros((B, n, n))
         f = CompiledFactors(empty, empty, empty, np.zeros(B, dtype=np.int64),
                             np.zeros((B, n), dtype=np.int64), np.zeros(B, dtype=np.bool_))
-    active_set.adjoint_batch(
-        _numpy(qp.Q), _numpy(qp.G), _numpy(sol.z), _numpy(sol.info.duals),
-        sol.binding.numpy(), sol.violated.numpy(), _numpy(sol.rho), use, f.valid, f.L, f.WA,
-        f.R, f.k, f.order, _numpy(grad_z), sol.delta, refine_steps, dQ, dq, dG, dh)
+    launch(
+        active_set.adjoint_batch, active_set.adjoint_batch_parallel, B, _numpy(qp.Q),
+        _numpy(qp.G), _numpy(sol.z), _numpy(sol.info.duals), sol.binding.numpy(),
+        sol.violated.numpy(), _numpy(sol.rho), use, f.valid, f.L, f.WA, f.R, f.k, f.order,
+        _numpy(grad_z), sol.delta, refine_steps, dQ, dq, dG, dh)
     out = grad_z.dtype
     return tuple(torch.from_numpy(g).to(out) for g in (dQ, dq, dG, dh)) + (None, None)

@@ -23,6 +23,8 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from bilevel.kernels import launch, prange
+
 from .config import SimParams
 from .geometry import float64_numpy
 from .kernels import (
@@ -89,11 +91,11 @@ def _wrap(a):
 
 
 @njit(cache=True, fastmath=FAST)
-def step_batch(state, action, z_exec, saturate, index, prev_dist,
-               frames, wall_mask, goal, fields, origins, resolution,
-               half_link, half_payload, half_robot, limits, dt, goal_tolerance, weights,
-               new_state, z_out, moved, dist, success, collision, reward):
-    """One step of every environment (:meth:`DQCTSim.step` before its bookkeeping).
+def _step_range(lo, hi, state, action, z_exec, saturate, index, prev_dist,
+                frames, wall_mask, goal, fields, origins, resolution,
+                half_link, half_payload, half_robot, limits, dt, goal_tolerance, weights,
+                new_state, z_out, moved, dist, success, collision, reward):
+    """One step of environments ``lo..hi−1`` (:meth:`DQCTSim.step` before its bookkeeping).
 
     ``saturate``: scale ``action`` uniformly into the limits (``kinematics.saturate``) and
     execute it; otherwise ``action`` is the (already saturated) command and ``z_exec`` the
@@ -102,7 +104,7 @@ def step_batch(state, action, z_exec, saturate, index, prev_dist,
     """
     bf = np.empty((3, 6))
     ze = np.empty(5)
-    for b in range(state.shape[0]):
+    for b in range(lo, hi):
         st, p = state[b], index[b]
         z = z_out[b]
         for i in range(5):
@@ -150,15 +152,15 @@ def step_batch(state, action, z_exec, saturate, index, prev_dist,
 
 
 @njit(cache=True, fastmath=FAST)
-def observe_context_batch(rows, state, last_cmd, index,
-                          frames, corners, wall_mask, goal, fields, origins, resolution,
-                          half_link, half_payload, half_robot, action_scale,
-                          ray_box, ray_cos, ray_sin, ray_range,
-                          limits, K, alpha, d_safe, dt, h_cap, far,
-                          obs, G, h):
+def _observe_context_range(lo, hi, rows, state, last_cmd, index,
+                           frames, corners, wall_mask, goal, fields, origins, resolution,
+                           half_link, half_payload, half_robot, action_scale,
+                           ray_box, ray_cos, ray_sin, ray_range,
+                           limits, K, alpha, d_safe, dt, h_cap, far,
+                           obs, G, h):
     """Observation row ``obs[j]`` (:meth:`DQCTSim.observe`) and lower-level context
-    ``G[j], h[j]`` (:func:`blct.lower_level.constraint_rows`) of environment ``rows[j]``.
-    An empty ``obs`` (0 rows) or ``G`` skips that part."""
+    ``G[j], h[j]`` (:func:`blct.lower_level.constraint_rows`) of environment ``rows[j]``,
+    for ``j`` in ``lo..hi−1``. An empty ``obs`` (0 rows) or ``G`` skips that part."""
     want_obs, want_ctx = obs.shape[0] > 0, G.shape[0] > 0
     W, R = frames.shape[1], ray_box.shape[0]
     bf, bc = np.empty((3, 6)), np.empty((3, 4, 2))
@@ -167,7 +169,7 @@ def observe_context_batch(rows, state, last_cmd, index,
     chosen, cd = np.empty(K, dtype=np.int64), np.empty((W, 8))
     dist_rows = np.empty(3 * K * 3)
     look = np.empty(5)
-    for j in range(rows.shape[0]):
+    for j in range(lo, hi):
         b = rows[j]
         st, p = state[b], index[b]
         _team_frames(st, half_link, half_payload, half_robot, bf)
@@ -210,6 +212,32 @@ def observe_context_batch(rows, state, last_cmd, index,
             _barrier_rows_env(bf, bc, frames[p], corners[p], wall_mask[p], K, c, s,
                               half_link, alpha, d_safe, dt, h_cap, far, Gj[14:], hj[14:],
                               dist_rows, d_bw, exact, known, chosen, cd)
+
+
+# Entry points: the same per-environment code on one thread, or over contiguous chunks of
+# the batch on ``chunks`` threads (bit-identical results; see bilevel.kernels.launch).
+@njit(cache=True, fastmath=FAST)
+def step_batch(state, *args):
+    _step_range(0, state.shape[0], state, *args)
+
+
+@njit(cache=True, fastmath=FAST, parallel=True)
+def step_batch_parallel(chunks, state, *args):
+    n = state.shape[0]
+    for c in prange(chunks):
+        _step_range(c * n // chunks, (c + 1) * n // chunks, state, *args)
+
+
+@njit(cache=True, fastmath=FAST)
+def observe_context_batch(rows, *args):
+    _observe_context_range(0, rows.shape[0], rows, *args)
+
+
+@njit(cache=True, fastmath=FAST, parallel=True)
+def observe_context_parallel(chunks, rows, *args):
+    n = rows.shape[0]
+    for c in prange(chunks):
+        _observe_context_range(c * n // chunks, (c + 1) * n // chunks, rows, *args)
 
 
 class CompiledWorld:
@@ -260,12 +288,13 @@ class CompiledWorld:
                "dist": np.empty(N), "success": np.empty(N, np.bool_),
                "collision": np.empty(N, np.bool_), "reward": np.empty(N)}
         a = float64_numpy(action)
-        step_batch(float64_numpy(state), a, a if z_exec is None else float64_numpy(z_exec),
-                   z_exec is None, index.contiguous().numpy(), float64_numpy(prev_dist),
-                   self.frames, self.wall_mask, self.goal, self.fields, self.origins,
-                   self.resolution, self.half_link, self.half_payload, self.half_robot,
-                   self.limits, p.dt, p.goal_tolerance, self.weights, out["state"], out["z"],
-                   out["moved"], out["dist"], out["success"], out["collision"], out["reward"])
+        launch(step_batch, step_batch_parallel, N, float64_numpy(state), a,
+               a if z_exec is None else float64_numpy(z_exec), z_exec is None,
+               index.contiguous().numpy(), float64_numpy(prev_dist), self.frames,
+               self.wall_mask, self.goal, self.fields, self.origins, self.resolution,
+               self.half_link, self.half_payload, self.half_robot, self.limits, p.dt,
+               p.goal_tolerance, self.weights, out["state"], out["z"], out["moved"],
+               out["dist"], out["success"], out["collision"], out["reward"])
         return {k: torch.from_numpy(v) if v.dtype == np.bool_ else
                 torch.from_numpy(v).to(self.dtype) for k, v in out.items()}
 
@@ -282,8 +311,9 @@ class CompiledWorld:
         obs = np.empty((n if observation else 0, self.obs_dim), dt)
         G = np.empty((n if context else 0, self.rows, 5), dt)
         h = np.empty((n if context else 0, self.rows), dt)
-        observe_context_batch(
-            rows_np, float64_numpy(state), float64_numpy(last_cmd), index.contiguous().numpy(),
+        launch(
+            observe_context_batch, observe_context_parallel, n, rows_np, float64_numpy(state),
+            float64_numpy(last_cmd), index.contiguous().numpy(),
             self.frames, self.corners, self.wall_mask, self.goal, self.fields, self.origins,
             self.resolution, self.half_link, self.half_payload, self.half_robot,
             self.action_scale, self.ray_box, self.ray_cos, self.ray_sin, self.params.ray_range,
