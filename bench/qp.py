@@ -80,6 +80,8 @@ def make_parser() -> argparse.ArgumentParser:
     p.add_argument("--active-fraction", type=float, default=0.1,
                    help="share of rows tight at the generator's feasible point")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--threads", type=int, default=1,
+                   help="torch threads (the native kernels follow it at N ≥ 256)")
     return p
 
 
@@ -146,7 +148,7 @@ def subset(qp: QP, k: int) -> QP:
 
 # ------------------------------------------------------------------------------ main
 def run(args: argparse.Namespace) -> list[Row]:
-    torch.set_num_threads(1)
+    torch.set_num_threads(args.threads)
     n, m = (4, 12) if args.small else (5, 24)
     peers = list(args.peers)
     skipped: dict[str, str] = {}
@@ -202,7 +204,7 @@ def table(rows: list[Row], args: argparse.Namespace) -> str:
     native = {r.N: r.us_per_instance for r in rows if r.method == "native"}
     lines = [
         f"QP solve + backward, n={n}, m={m}, float64, torch {torch.__version__}, "
-        f"{torch.get_num_threads()} thread, {platform.machine()} "
+        f"{torch.get_num_threads()} thread(s), {platform.machine()} "
         f"({os.cpu_count()} cores visible), active_fraction={args.active_fraction}",
         "",
         "| N | method | µs / instance | × native | max abs Δz vs native | failed | note |",
