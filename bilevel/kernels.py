@@ -14,6 +14,7 @@ method of :mod:`bilevel.active_set` hands over); otherwise the torch path runs.
 from __future__ import annotations
 
 import math
+import os
 
 import numpy as np
 
@@ -37,13 +38,21 @@ except ImportError:  # pragma: no cover - numba is a dependency; keep working wi
 MIN_PER_THREAD = 128
 
 
+_POOL_PID: int | None = None  # the process in which the kernels first ran multi-threaded
+
+
 def kernel_threads(n: int) -> int:
     """Threads for a compiled batch kernel over ``n`` instances.
 
     Follows ``torch.get_num_threads()``, so one setting governs torch and the kernels (and
     benchmarks at "1 thread" are single-threaded throughout), capped by numba's pool and
     by ``n / MIN_PER_THREAD``. Sets numba's thread count when more than one is used.
+
+    A process forked after its parent ran multi-threaded kernels stays single-threaded:
+    numba's ``omp`` layer (GNU OpenMP, the default on Linux without TBB) cannot start a
+    parallel region there (the child would be terminated or hang).
     """
+    global _POOL_PID
     if not AVAILABLE:
         return 1
     import torch
@@ -51,6 +60,11 @@ def kernel_threads(n: int) -> int:
     threads = min(torch.get_num_threads(), numba.config.NUMBA_NUM_THREADS,
                   n // MIN_PER_THREAD)
     if threads <= 1:
+        return 1
+    pid = os.getpid()
+    if _POOL_PID is None:
+        _POOL_PID = pid
+    elif _POOL_PID != pid and numba.threading_layer() == "omp":
         return 1
     numba.set_num_threads(threads)
     return threads

@@ -7,6 +7,8 @@ one thread (bilevel.kernels.launch); each instance runs the same code either way
 
 from __future__ import annotations
 
+import multiprocessing
+import sys
 from collections.abc import Iterator
 from contextlib import contextmanager
 
@@ -84,3 +86,20 @@ def test_sim_step_identical_on_two_threads() -> None:
             runs.append(out)
     for a, b in zip(*runs):
         assert torch.equal(a, b)
+
+
+def _child_threads(_: int) -> int:
+    torch.set_num_threads(2)
+    return qp_kernels.kernel_threads(10_000)
+
+
+@pytest.mark.skipif(sys.platform != "linux", reason="fork start method")
+def test_forked_children_after_parallel_kernels_stay_single_threaded() -> None:
+    """GNU OpenMP (numba's default "omp" layer here) cannot start a parallel region in a
+    forked child of a process that used it: the kernels fall back to one thread there.
+    (torch's own OpenMP has the same limit: use the "spawn" start method for workers.)"""
+    with torch_threads(2):
+        QPLayer("native", "detached")(_random_qps(600, seed=3))  # the parent's pool is up
+        assert qp_kernels.kernel_threads(10_000) == 2
+    with multiprocessing.get_context("fork").Pool(2) as pool:
+        assert pool.map_async(_child_threads, [0, 1]).get(timeout=60) == [1, 1]
