@@ -15,8 +15,12 @@ Columns (environment steps per second = N · steps / wall time):
 * ``VMAS``: ``vmas.make_env("joint_passage", N)`` with ``env.get_random_action`` for each
   agent (no resets, as VMAS's own benchmarks step it).
 
+``--threads`` sets ``torch.set_num_threads``; the compiled kernels (simulator step, QP
+solve) follow it and split batches of ≥ 128 environments per thread over numba threads,
+and VMAS uses it for torch's intra-op parallelism.
+
 Timings are wall-clock on whatever machine runs this; other processes on the same cores
-change them, especially with 2 threads (intra-op threads then wait at barriers).
+change them, especially with 2 threads (threads then wait for each other).
 """
 
 from __future__ import annotations
