@@ -26,6 +26,7 @@ from __future__ import annotations
 
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field, fields
+from typing import Any
 
 import torch
 from torch import Tensor
@@ -230,7 +231,8 @@ class NLSProblem:
         return viol.amax(-1)
 
 
-def _as_rows(name: str, out: Tensor, z: Tensor) -> Tensor:
+def _as_rows(name: str, out: Any, z: Tensor) -> Tensor:
+    """``out`` if it is a ``(B, k)`` tensor of rows for the batch of ``z``; else a clear error."""
     if not isinstance(out, Tensor) or out.ndim != 2 or out.shape[0] != z.shape[0]:
         shape = tuple(out.shape) if isinstance(out, Tensor) else type(out).__name__
         raise ValueError(f"NLSProblem.{name}(z, params) must return (B={z.shape[0]}, k) "

@@ -54,7 +54,7 @@ import torch
 from torch import Tensor, nn
 
 from .info import FAILED, RELAXED, SOLVED
-from .nls import NLSInfo, NLSProblem, Residual
+from .nls import NLSInfo, NLSProblem, Residual, _as_rows
 from .qp import QP
 
 Gradient = Literal["implicit", "unrolled", "truncated", "detached"]
@@ -129,14 +129,6 @@ def _jacobian(fn: Residual, z: Tensor, params: Any, rows: Tensor) -> Tensor:
 
 def _index(params: Any, idx: Tensor, B: int) -> dict[str, Tensor]:
     return {k: v[idx] if v.shape[0] == B else v for k, v in params.items()}
-
-
-def _as_rows(name: str, out: Any, z: Tensor) -> Tensor:
-    if not isinstance(out, Tensor) or out.ndim != 2 or out.shape[0] != z.shape[0]:
-        shape = tuple(out.shape) if isinstance(out, Tensor) else type(out).__name__
-        raise ValueError(f"NLSProblem.{name}(z, params) must return (B={z.shape[0]}, k) "
-                         f"rows, got {shape}")
-    return out
 
 
 def _mv(M: Tensor, v: Tensor) -> Tensor:
