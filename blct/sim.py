@@ -102,11 +102,11 @@ class DQCTSim:
         self.path_length = z(N)
         self.prev_dist = z(N)
         self._stale = True
-        self._world = None
-        if compiled and dtype not in (torch.float32, torch.float64):
+        kernel_dtype = dtype in (torch.float32, torch.float64)
+        if compiled and not kernel_dtype:
             raise ValueError(f"compiled=True needs float32 or float64, got {dtype}")
-        if (dtype in (torch.float32, torch.float64)
-                and compiled_applies(compiled, self.state)):
+        self._world = None
+        if kernel_dtype and compiled_applies(compiled, self.state):
             from .step_kernels import CompiledWorld
 
             self._world = CompiledWorld(self.pool, self.params, self.ray_dirs)
