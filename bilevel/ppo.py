@@ -25,6 +25,12 @@ acts on and what the buffer stores, so collection and update see identical input
 evaluation time. Reward normalisation divides rewards by a running standard deviation of
 the discounted return, like Stable-Baselines3's ``VecNormalize``.
 
+Optimiser: :class:`Adam` here is torch's Adam (the default single-tensor update, the
+same arithmetic in the same order, so the same seed gives the same bytes) without
+``torch.optim``'s machinery: building any ``torch.optim`` optimiser imports
+``torch._dynamo`` (≈ 1.7 s of every command's start-up on a 2-core CPU). Its
+``state_dict`` is ``torch.optim.Adam``'s, so checkpoints load either way.
+
 Randomness: :class:`PPO` seeds torch's global generator with ``config.seed`` (the policy
 samples from it) and resets the environment with that seed on the first rollout. A
 checkpoint (:meth:`PPO.state_dict`) holds the generator states too, and the environment's
@@ -132,6 +138,100 @@ class PPOConfig:
                 raise bad(name, "must be a bool")
         if isinstance(self.seed, bool) or not isinstance(self.seed, int):
             raise bad("seed", "must be an integer")
+
+
+# =========================================================================== optimiser
+class Adam:
+    """``torch.optim.Adam`` (no weight decay, no AMSGrad, one parameter group) without
+    ``torch.optim``: the update is torch's single-tensor one, op for op (lerp of the first
+    moment, ``mul_`` + ``addcmul_`` of the second, Python-float bias corrections), so its
+    results are identical bit for bit; ``state_dict`` / ``load_state_dict`` use
+    ``torch.optim.Adam``'s layout. ``param_groups[0]["lr"]`` may be changed between steps."""
+
+    def __init__(self, params: Any, lr: float = 1e-3, betas: tuple[float, float] = (0.9, 0.999),
+                 eps: float = 1e-8) -> None:
+        self.params: list[nn.Parameter] = list(params)
+        self.param_groups: list[dict[str, Any]] = [{
+            "lr": lr, "betas": tuple(betas), "eps": eps, "weight_decay": 0, "amsgrad": False,
+            "maximize": False, "foreach": None, "capturable": False, "differentiable": False,
+            "fused": None, "decoupled_weight_decay": False,
+            "params": list(range(len(self.params))),
+        }]
+        self.state: dict[int, dict[str, Tensor]] = {}
+
+    def zero_grad(self, set_to_none: bool = True) -> None:
+        for p in self.params:
+            if p.grad is None:
+                continue
+            if set_to_none:
+                p.grad = None
+            else:
+                p.grad.detach_()
+                p.grad.zero_()
+
+    @torch.no_grad()
+    def step(self) -> None:
+        group = self.param_groups[0]
+        lr, (beta1, beta2), eps = group["lr"], group["betas"], group["eps"]
+        for i, param in enumerate(self.params):
+            grad = param.grad
+            if grad is None:
+                continue
+            state = self.state.get(i)
+            if state is None:  # as torch.optim.Adam's lazy state initialisation
+                state = self.state[i] = {
+                    "step": torch.tensor(0.0, dtype=_scalar_dtype()),
+                    "exp_avg": torch.zeros_like(param, memory_format=torch.preserve_format),
+                    "exp_avg_sq": torch.zeros_like(param, memory_format=torch.preserve_format),
+                }
+            exp_avg, exp_avg_sq, step_t = state["exp_avg"], state["exp_avg_sq"], state["step"]
+            step_t += 1
+            exp_avg.lerp_(grad, 1 - beta1)
+            exp_avg_sq.mul_(beta2).addcmul_(grad, grad, value=1 - beta2)
+            step = step_t.item()
+            bias_correction1 = 1 - beta1**step
+            bias_correction2 = 1 - beta2**step
+            step_size = lr / bias_correction1
+            bias_correction2_sqrt = bias_correction2**0.5
+            denom = (exp_avg_sq.sqrt() / bias_correction2_sqrt).add_(eps)
+            param.addcdiv_(exp_avg, denom, value=-step_size)
+
+    def state_dict(self) -> dict[str, Any]:
+        """``torch.optim.Adam.state_dict()``'s layout (tensors are references, as there)."""
+        return {"state": {i: dict(s) for i, s in self.state.items()},
+                "param_groups": [dict(g, params=list(g["params"])) for g in self.param_groups]}
+
+    def load_state_dict(self, state_dict: dict[str, Any]) -> None:
+        """Load a :meth:`state_dict` (or a ``torch.optim.Adam`` one); ``ValueError`` when it
+        does not match the parameters."""
+        groups = state_dict["param_groups"]
+        if len(groups) != 1 or len(groups[0]["params"]) != len(self.params):
+            raise ValueError("loaded optimizer state does not match the parameters: "
+                             f"{[len(g['params']) for g in groups]} vs [{len(self.params)}]")
+        saved = groups[0]
+        for key in ("weight_decay", "amsgrad", "maximize"):
+            if saved.get(key):
+                raise ValueError(f"optimizer state has {key}={saved[key]!r}; this Adam has none")
+        ids = {old: new for new, old in enumerate(saved["params"])}
+        state: dict[int, dict[str, Tensor]] = {}
+        for old, entry in state_dict["state"].items():
+            i = ids[int(old)]
+            param = self.params[i]
+            out = {}
+            for key, value in entry.items():
+                if key != "step" and value.shape != param.shape:
+                    raise ValueError(f"optimizer state {key} of parameter {i} has shape "
+                                     f"{tuple(value.shape)}, the parameter {tuple(param.shape)}")
+                out[key] = value.clone() if key == "step" else value.to(
+                    dtype=param.dtype, device=param.device).clone()
+            state[i] = out
+        self.state = state
+        self.param_groups = [{**saved, "params": list(range(len(self.params)))}]
+
+
+def _scalar_dtype() -> torch.dtype:
+    """The dtype of Adam's step counter (``torch.optim.optimizer._get_scalar_dtype``)."""
+    return torch.float64 if torch.get_default_dtype() == torch.float64 else torch.float32
 
 
 # =========================================================================== normalisers
@@ -281,9 +381,7 @@ class PPO:
         param = next(policy.parameters())
         self.device, self.dtype = param.device, param.dtype
         torch.manual_seed(config.seed)
-        self.optimizer = torch.optim.Adam(
-            policy.parameters(), lr=config.learning_rate, eps=config.adam_eps
-        )
+        self.optimizer = Adam(policy.parameters(), lr=config.learning_rate, eps=config.adam_eps)
         self.obs_rms = RunningMeanStd((env.obs_dim,), self.device) if config.norm_obs else None
         self.reward_scaler = (
             RewardScaler(env.num_envs, config.gamma, config.clip_reward, self.device)
@@ -434,9 +532,12 @@ class PPO:
         b_obs, b_samples = flat(rollout.obs), flat(rollout.samples)
         b_logp, b_values = flat(rollout.log_probs), flat(rollout.values)
         b_adv, b_returns = flat(rollout.advantages), flat(rollout.returns)
-        b_ctx = map_context(rollout.contexts, flat)
         batch = b_obs.shape[0]
         use_residual = cfg.projection_coef > 0 and policy.mode != "none"
+        # Modes none / detached never read the context unless the residual penalty
+        # projects μ: gathering it per minibatch would only copy memory.
+        reads_context = use_residual or policy.mode not in ("none", "detached")
+        b_ctx = map_context(rollout.contexts, flat) if reads_context else None
 
         sums: dict[str, float] = {}
         n_updates = 0
@@ -447,7 +548,8 @@ class PPO:
             perm = torch.randperm(batch, device=self.device)
             for idx in torch.tensor_split(perm, cfg.num_minibatches):
                 ev = policy.evaluate(
-                    b_obs[idx], index_context(b_ctx, idx), b_samples[idx],
+                    b_obs[idx], index_context(b_ctx, idx) if reads_context else None,
+                    b_samples[idx],
                     projection_residual=use_residual,
                 )
                 logratio = ev.log_prob - b_logp[idx]
@@ -665,5 +767,5 @@ class PPO:
             self._next_obs, self._next_context = None, None  # reset on the next collect
 
 
-__all__ = ["PPO", "PPOConfig", "Rollout", "RunningMeanStd", "RewardScaler", "compute_gae",
+__all__ = ["Adam", "PPO", "PPOConfig", "Rollout", "RunningMeanStd", "RewardScaler", "compute_gae",
            "explained_variance"]

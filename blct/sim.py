@@ -42,7 +42,7 @@ from torch import Tensor
 
 from . import robust_lower
 from .config import SimParams
-from .geometry import any_overlap, box_box_distance, box_rays, compiled_applies
+from .geometry import any_overlap, box_box_signed_distance, box_rays, compiled_applies
 from .kinematics import (
     integrate,
     payload_frame_velocities,
@@ -429,7 +429,8 @@ class DQCTSim:
     def clearance(self) -> Tensor:
         """Smallest signed distance of any body to any wall, (N,)."""
         walls, mask = self.walls()
-        d, *_ = box_box_distance(self.bodies()[:, :, None], walls[:, None])
+        # the distance alone (no witnesses): box_box_distance's values at ≈ 40 % of its cost
+        d = box_box_signed_distance(self.bodies()[:, :, None], walls[:, None])
         d = torch.where(mask[:, None], d, torch.full_like(d, float("inf")))
         return d.flatten(1).amin(-1)
 

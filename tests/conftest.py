@@ -8,7 +8,16 @@ under its time budget; ``long`` is the on-demand profile for a deeper search:
 
 from __future__ import annotations
 
+import atexit
 import os
+import shutil
+import tempfile
+
+# Geodesic fields are cached on disk (blct.scenarios.geodesic): the suite, its subprocesses
+# included, uses a cache of its own, never the user's ~/.cache/blct.
+_CACHE = tempfile.mkdtemp(prefix="blct-test-cache-")
+os.environ["BLCT_CACHE"] = _CACHE
+atexit.register(shutil.rmtree, _CACHE, ignore_errors=True)
 
 try:
     from hypothesis import HealthCheck, settings

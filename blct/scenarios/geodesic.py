@@ -37,6 +37,16 @@ Outside the free space
     Every cell not reached this way (inside the walls, outside the map) holds the large
     finite :data:`UNREACHABLE`.
 
+Cache
+    A field is a pure function of its inputs, so :func:`compute_field` keeps each one on
+    disk (``$BLCT_CACHE/geodesic/``, default ``~/.cache/blct``; ``BLCT_CACHE=off``
+    disables it), keyed by a hash of the inputs (walls, goal, grid, resolution, inflation,
+    stencil), :data:`FIELD_VERSION` and the source of this module and
+    ``_geometry.py``: an edit of the algorithm never reads an old field. Every file
+    carries the digest of its values; one that does not verify (truncated, corrupt, another
+    shape) is rebuilt and rewritten, and an unwritable cache only costs the rebuild. Building
+    the ≈ 600 fields a default command needs took ≈ 8 s; reading them back takes ≈ 0.1 s.
+
 Lookup
     :func:`geodesic_distance` (torch, batched over environments, no Python loop) and
     :func:`lookup_numpy` interpolate bilinearly between cell centres and clamp points to the
@@ -45,8 +55,13 @@ Lookup
 
 from __future__ import annotations
 
+import hashlib
+import os
+import struct
+import tempfile
 from functools import lru_cache
 from math import gcd
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -64,6 +79,10 @@ __all__ = [
     "clearance_grid",
     "visible_cells",
     "compute_field",
+    "build_field",
+    "cache_dir",
+    "field_key",
+    "FIELD_VERSION",
     "geodesic_distance",
     "lookup_numpy",
 ]
@@ -76,6 +95,89 @@ INFLATION = 0.15
 UNREACHABLE = 100.0
 #: Stencil radius of the Dijkstra graph (cells).
 STENCIL_RADIUS = 4
+#: Version of the field construction; part of every cache key (bump it when the field of
+#: the same inputs changes; edits of this module's source change the key anyway).
+FIELD_VERSION = 1
+#: Environment variable naming the cache folder (``off`` / ``0`` / ``none``: no cache).
+CACHE_ENV = "BLCT_CACHE"
+_MAGIC = b"BLCTGEO1"
+_HEADER = struct.Struct("<8sII32s")  # magic, H, W, sha256 of the float32 payload
+
+
+def cache_dir() -> Path | None:
+    """The folder of cached fields (``$BLCT_CACHE/geodesic``, default
+    ``$XDG_CACHE_HOME/blct/geodesic`` or ``~/.cache/blct/geodesic``); ``None`` when
+    ``BLCT_CACHE`` is ``off`` / ``0`` / ``none`` / empty."""
+    value = os.environ.get(CACHE_ENV)
+    if value is not None:
+        if value.strip().lower() in ("", "0", "off", "none", "false"):
+            return None
+        return Path(value).expanduser() / "geodesic"
+    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    return Path(base) / "blct" / "geodesic"
+
+
+@lru_cache(maxsize=1)
+def _code_digest() -> bytes:
+    """Hash of the source the field depends on (this module and ``_geometry.py``)."""
+    h = hashlib.sha256(f"field-v{FIELD_VERSION}".encode())
+    here = Path(__file__).resolve().parent
+    for name in ("geodesic.py", "_geometry.py"):
+        try:
+            h.update((here / name).read_bytes())
+        except OSError:  # no source (a frozen install): the version constant alone
+            h.update(name.encode())
+    return h.digest()
+
+
+def field_key(walls: np.ndarray, goal: np.ndarray, origin: np.ndarray, shape: tuple[int, int],
+              resolution: float, inflation: float, stencil_radius: int) -> str:
+    """The cache key of a field: sha256 of its inputs (as float64) and of the code."""
+    h = hashlib.sha256(_code_digest())
+    walls = np.ascontiguousarray(np.asarray(walls, dtype=np.float64).reshape(-1, 5))
+    for a in (walls, goal, origin):
+        a = np.ascontiguousarray(np.asarray(a, dtype="<f8"))
+        h.update(struct.pack("<q", a.size))
+        h.update(a.tobytes())
+    h.update(struct.pack("<qqddq", int(shape[0]), int(shape[1]), float(resolution),
+                         float(inflation), int(stencil_radius)))
+    return h.hexdigest()
+
+
+def _read_cached(path: Path, shape: tuple[int, int]) -> np.ndarray | None:
+    """The field stored at ``path``, or ``None`` when it is missing or does not verify."""
+    try:
+        blob = path.read_bytes()
+    except OSError:
+        return None
+    h, w = shape
+    if len(blob) != _HEADER.size + 4 * h * w:
+        return None
+    magic, fh, fw, digest = _HEADER.unpack_from(blob)
+    payload = blob[_HEADER.size:]
+    if magic != _MAGIC or (fh, fw) != (h, w) or hashlib.sha256(payload).digest() != digest:
+        return None
+    return np.frombuffer(payload, dtype="<f4").reshape(h, w).astype(np.float32)
+
+
+def _write_cached(path: Path, field: np.ndarray) -> None:
+    """Store ``field`` atomically (a unique temporary file, then a rename); an unwritable
+    cache is ignored."""
+    payload = np.ascontiguousarray(field, dtype="<f4").tobytes()
+    header = _HEADER.pack(_MAGIC, field.shape[0], field.shape[1],
+                          hashlib.sha256(payload).digest())
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp")
+        try:
+            with os.fdopen(fd, "wb") as f:
+                f.write(header + payload)
+            os.replace(tmp, path)
+        except BaseException:
+            Path(tmp).unlink(missing_ok=True)
+            raise
+    except OSError:
+        pass
 
 
 def cell_centres(origin: np.ndarray, shape: tuple[int, int], resolution: float) -> np.ndarray:
@@ -156,7 +258,33 @@ def compute_field(
     inflation: float = INFLATION,
     stencil_radius: int = STENCIL_RADIUS,
 ) -> np.ndarray:
-    """Geodesic distance grid ``(H, W)`` (float32) to ``goal`` for the payload centre.
+    """Geodesic distance grid ``(H, W)`` (float32) to ``goal``: :func:`build_field`'s
+    result, read from the on-disk cache when it holds this field (see the module
+    docstring), else built and stored. Same arguments and errors as :func:`build_field`."""
+    shape = (int(shape[0]), int(shape[1]))
+    folder = cache_dir()
+    if folder is None:
+        return build_field(walls, goal, origin, shape, resolution, inflation, stencil_radius)
+    path = folder / (field_key(walls, goal, origin, shape, resolution, inflation,
+                               stencil_radius) + ".f32")
+    field = _read_cached(path, shape)
+    if field is None:
+        field = build_field(walls, goal, origin, shape, resolution, inflation, stencil_radius)
+        _write_cached(path, field)
+    return field
+
+
+def build_field(
+    walls: np.ndarray,
+    goal: np.ndarray,
+    origin: np.ndarray,
+    shape: tuple[int, int],
+    resolution: float = RESOLUTION,
+    inflation: float = INFLATION,
+    stencil_radius: int = STENCIL_RADIUS,
+) -> np.ndarray:
+    """Geodesic distance grid ``(H, W)`` (float32) to ``goal`` for the payload centre,
+    computed (no cache).
 
     Args:
         walls: ``(N, 5)`` wall boxes.
