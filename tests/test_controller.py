@@ -1,0 +1,212 @@
+"""blct.controller: commands equal the training-time path (DQCTSim.observe_at + PPO.predict:
+policy mean + QPLayer) on states from test-set rollouts — robust lower level off and on,
+ideal world and go1 — one team at a time and batched; the stop fallback; the inputs."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from controller_cases import GO1_ROBUST, make_checkpoint, training_path
+
+from bilevel.info import FAILED
+from blct import scenarios
+from blct.controller import (
+    CERTIFIED,
+    SOLVER,
+    STOPPED,
+    Controller,
+    ControllerError,
+    layout_from_walls,
+)
+
+TOL = 1e-6
+
+
+@pytest.fixture(scope="module")
+def ckpts(tmp_path_factory) -> dict[str, Path]:
+    root = tmp_path_factory.mktemp("ckpt")
+    return {
+        "ideal": make_checkpoint(root / "ideal" / "checkpoints" / "best.pt"),
+        "go1_robust": make_checkpoint(root / "go1r" / "best.pt", GO1_ROBUST, seed=1),
+        "go1_plain": make_checkpoint(root / "go1" / "best.pt", ["locomotion=go1"], seed=2),
+        "rl": make_checkpoint(root / "rl" / "best.pt", ["lower=none"], seed=3, gain=20.0),
+    }
+
+
+@pytest.fixture(scope="module")
+def rollouts(ckpts) -> dict[str, dict]:
+    return {k: training_path(p, noise=0.3 if k != "rl" else 0.0, seed=4)
+            for k, p in ckpts.items()}
+
+
+def _compare(ctl: Controller, r: dict) -> tuple[np.ndarray, np.ndarray]:
+    ctl.set_maps(r["layouts"])
+    z = ctl.batch(r["state"], r["velocity"], r["last_cmd"], r["index"])
+    return z, ctl.status.copy()
+
+
+@pytest.mark.parametrize("world", ["ideal", "go1_robust", "go1_plain", "rl"])
+def test_batched_commands_equal_the_training_path(ckpts, rollouts, world):
+    r = rollouts[world]
+    ctl = Controller.load(ckpts[world])
+    assert ctl.uses_qp == (world != "rl")
+    z, status = _compare(ctl, r)
+    certified = status == CERTIFIED
+    # the kernel certifies what the training path solves; what it does not is stopped
+    assert certified.mean() > 0.9
+    np.testing.assert_array_equal(certified, r["status"] == 0)
+    assert np.abs(z[certified] - r["command"][certified]).max() <= TOL
+    np.testing.assert_array_equal(z[~certified], 0.0)
+    # the observation the actor saw is the training path's normalised one
+    np.testing.assert_allclose(ctl.last_obs, r["obs"], atol=1e-6)
+
+
+def test_the_robust_lower_level_is_what_the_controller_solves(ckpts, rollouts):
+    """With the robust rows switched off (same weights), go1 commands differ: the
+    controller really applies the run's predict_lag / tube (and the go1 preset's gains)."""
+    r = rollouts["go1_robust"]
+    ctl = Controller.load(ckpts["go1_robust"])
+    z, status = _compare(ctl, r)
+    ctl.ip[1] = 0  # predict_lag off
+    ctl.fp[21] = 0.0  # no tube
+    z_off, status_off = _compare(ctl, r)
+    both = (status == CERTIFIED) & (status_off == CERTIFIED)
+    assert np.abs(z[both] - z_off[both]).max() > 1e-3
+
+
+def test_one_team_at_a_time_equals_the_batch(ckpts, rollouts):
+    r = rollouts["go1_robust"]
+    ctl = Controller.load(ckpts["go1_robust"])
+    z_batch, _ = _compare(ctl, r)
+    ctl.set_maps(r["layouts"])
+    for i in range(0, len(r["state"]), 7):
+        ctl.set_map(r["layouts"][r["index"][i]])
+        z = ctl(r["state"][i], r["velocity"][i], last_cmd=r["last_cmd"][i])
+        assert z.shape == (5,)
+        np.testing.assert_allclose(z, z_batch[i], atol=1e-12)
+        if ctl.status[0] == CERTIFIED:
+            assert np.abs(z - r["command"][i]).max() <= TOL
+
+
+@pytest.mark.parametrize("backend", ["numpy", "torch"])
+def test_an_episode_through_the_controller_is_the_training_paths(ckpts, backend):
+    """One team driven by the controller alone (its own last command) in the simulator
+    takes the training-time path's commands step by step."""
+    from controller_cases import sim_at
+
+    from blct.train import evaluation_ppo, load_checkpoint, sim_params
+
+    blob = load_checkpoint(ckpts["go1_robust"])
+    cfg = {**blob["config"], "device": "cpu"}
+    ppo, params = evaluation_ppo(cfg, blob), sim_params(cfg)
+    lay = scenarios.test_set("left")[3]
+    sim = sim_at(params, [lay])
+    ctl = Controller.load(ckpts["go1_robust"], backend=backend, map=lay)
+    obs, ctx = sim.reset(seed=5)
+    for _ in range(30):
+        z = ctl(sim.state[0].double().numpy(), sim.robot_velocity()[0].double().numpy())
+        a = ppo.predict(obs, ctx)
+        if ctl.status[0] == CERTIFIED:
+            assert np.abs(z - a[0].double().numpy()).max() <= TOL
+        obs, _, term, trunc, ctx, _ = sim.step(a)
+        if bool(term | trunc):
+            break
+        ctl._last = sim.last_cmd.double().numpy()  # the executed (saturated) command
+
+
+def test_uncertified_solves_stop_or_take_the_training_solver(ckpts, rollouts):
+    """Lag states driving the team sideways faster than the limits can undo make some QPs
+    infeasible: the controller stops there (zeros), or with fallback="solver" returns the
+    training-time solver's (relaxed) command, so it equals the training path everywhere."""
+    from controller_cases import sim_at
+
+    from blct.train import evaluation_ppo, load_checkpoint, sim_params
+
+    r = rollouts["go1_robust"]
+    blob = load_checkpoint(ckpts["go1_robust"])
+    cfg = {**blob["config"], "device": "cpu"}
+    ppo = evaluation_ppo(cfg, blob)
+
+    vel = r["velocity"].copy()
+    g = np.random.default_rng(0)
+    vel[..., :2] = g.choice([-1.5, 1.5], size=vel[..., :2].shape)
+    state = torch.from_numpy(r["state"]).float()
+    sim = sim_at(sim_params(cfg), r["layouts"])
+    obs, ctx = sim.observe_at(state, torch.from_numpy(r["last_cmd"]).float(),
+                              torch.from_numpy(r["index"]), torch.from_numpy(vel).float())
+    step = ppo.policy.act(ppo.normalize_obs(obs), ctx, deterministic=True)
+    want, status = step.action.double().numpy(), step.info.status.numpy()
+    assert (status != 0).sum() >= 5, "too few infeasible states to test the fallback"
+    stop = Controller.load(ckpts["go1_robust"])
+    stop.set_maps(r["layouts"])
+    z = stop.batch(r["state"], vel, r["last_cmd"], r["index"])
+    np.testing.assert_array_equal(stop.status != CERTIFIED, status != 0)
+    assert (stop.status[status != 0] == STOPPED).all()
+    np.testing.assert_array_equal(z[status != 0], 0.0)
+    solver = Controller.load(ckpts["go1_robust"], fallback="solver")
+    solver.set_maps(r["layouts"])
+    z = solver.batch(r["state"], vel, r["last_cmd"], r["index"])
+    # the training solver's failed points are not executed (stop); whether a solve fails
+    # is as fragile as it sounds (1-ulp differences of the rows decide it), so only the
+    # instances it did not fail on are compared
+    stopped = solver.status == STOPPED
+    np.testing.assert_array_equal(z[stopped], 0.0)
+    assert stopped.sum() <= (status == FAILED).sum() + 1
+    both = ~stopped & (status != FAILED)
+    assert (solver.status[both & (status != 0)] == SOLVER).all()
+    assert both.sum() >= len(z) - 2 * (status == FAILED).sum() - 1
+    assert np.abs(z[both] - want[both]).max() <= TOL
+
+
+def test_the_last_command_is_kept_and_reset(ckpts):
+    lay = scenarios.test_set("left")[1]
+    ctl = Controller.load(ckpts["ideal"], map=lay)
+    first = ctl(lay.start)
+    second = ctl(lay.start)  # its observation holds `first` as the last command
+    ctl.reset()
+    np.testing.assert_array_equal(ctl(lay.start), first)
+    assert np.abs(second - first).max() > 0
+    np.testing.assert_array_equal(ctl(lay.start, last_cmd=first), second)
+
+
+def test_a_run_folder_loads_its_best_checkpoint(ckpts):
+    folder = ckpts["ideal"].parent.parent
+    lay = scenarios.test_set("left")[0]
+    a = Controller.load(folder, map=lay)(lay.start)
+    b = Controller.load(ckpts["ideal"], map=lay)(lay.start)
+    np.testing.assert_array_equal(a, b)
+
+
+def test_wall_boxes_and_a_goal_make_a_map(ckpts):
+    """The map as a robot has it: wall boxes and a goal (the geodesic grid computed)."""
+    lay = scenarios.test_set("left")[2]
+    made = layout_from_walls(lay.walls, lay.goal)
+    pts = lay.start[None, :2] + np.array([[0.0, 0.0], [0.5, 0.0], [0.0, 0.3]])
+    np.testing.assert_allclose(made.geodesic(pts), lay.geodesic(pts), atol=0.15)
+    ctl = Controller.load(ckpts["ideal"])
+    ctl.set_map(walls=lay.walls, goal=lay.goal)
+    z = ctl(lay.start)
+    assert np.isfinite(z).all() and ctl.status[0] == CERTIFIED
+    ctl.set_map(lay)
+    z_lay = ctl(lay.start)
+    assert np.abs(z - z_lay).max() < 0.2  # the same walls; the grids differ by a cell
+
+
+def test_bad_inputs_are_named(ckpts, tmp_path):
+    ctl = Controller.load(ckpts["ideal"])
+    with pytest.raises(ControllerError, match="set the map first"):
+        ctl(np.zeros(5))
+    ctl.set_maps(scenarios.test_set("left")[:2])
+    with pytest.raises(ValueError, match="finite"):
+        ctl.batch(np.full((1, 5), np.nan))
+    with pytest.raises(ValueError, match="map indices"):
+        ctl.batch(np.zeros((2, 5)), index=[0, 2])
+    with pytest.raises(ValueError, match="shape"):
+        ctl.batch(np.zeros((2, 4)))
+    with pytest.raises(ValueError, match="backend"):
+        Controller.load(ckpts["ideal"], backend="tensorflow")
+    with pytest.raises(ControllerError, match="no checkpoints"):
+        Controller.load(tmp_path)
