@@ -378,7 +378,8 @@ def layout_from_walls(walls: Any, goal: Any, start: Any | None = None) -> Any:
     shape = tuple(int(math.ceil(s / RESOLUTION)) + 1 for s in (hi - lo)[::-1])
     field = compute_field(walls, goal, lo, shape, RESOLUTION)
     start = np.zeros(5) if start is None else np.asarray(start, np.float64)
-    return scenarios.Layout(walls=walls, start=start, goal=goal, widths=(), params={},
+    return scenarios.Layout(walls=walls, start=start, goal=goal, widths=(),
+                            params={"side_by_side": False, "start_mode": "given"},
                             solvable=True, solvable_reason="given", field=field,
                             field_origin=lo, field_resolution=RESOLUTION, scenario="")
 

@@ -19,6 +19,17 @@ if [ ! -f "$stamp" ] || [ "$(cat "$stamp")" != "$want" ]; then
   .venv/bin/python -m pip install -q -e ".[dev,sweep,baselines,stats]"
   echo "$want" > "$stamp"
 fi
+# The optional deploy extra (ONNX export + ONNX Runtime, blct.controller): non-fatal, its
+# own stamp. Without it tests/test_onnx_export.py skips. BLCT_NO_DEPLOY=1 skips it.
+dstamp=".venv/.deploy-installed"
+dwant="$(grep -E '^deploy = ' pyproject.toml | sha256sum | cut -d' ' -f1)"
+if [ "${BLCT_NO_DEPLOY:-0}" != 1 ] && { [ ! -f "$dstamp" ] || [ "$(cat "$dstamp")" != "$dwant" ]; }; then
+  if .venv/bin/python -m pip install -q -e ".[deploy]"; then
+    echo "$dwant" > "$dstamp"
+  else
+    echo "[setup] warning: the optional deploy extra (onnx, onnxruntime) did not install; its tests will skip" >&2
+  fi
+fi
 # The optional theseus-ai extra (bilevel.NLSLayer): its own idempotent script, with its own
 # stamp. Non-fatal: without it tests/test_theseus.py skips and lower=nls says how to install.
 # BLCT_NO_THESEUS=1 skips it.
