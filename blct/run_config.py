@@ -95,8 +95,12 @@ def validate(cfg: Mapping[str, Any]) -> None:
         scenarios.make_generator(scen["name"])
     except ValueError as exc:
         raise ConfigError(str(exc)) from exc
-    _unknown(scen, ("name", "pool_size"), "scenario")
+    _unknown(scen, ("name", "pool_size", "hard_fraction"), "scenario")
     _int(scen.get("pool_size", 1), "scenario.pool_size")
+    frac = scen.get("hard_fraction", 0.0)
+    if (isinstance(frac, bool) or not isinstance(frac, (int, float))
+            or not 0.0 <= float(frac) <= 1.0):
+        raise ConfigError(f"scenario.hard_fraction must be a number in [0, 1], got {frac!r}")
     if cfg.get("mode", "train") not in ("train", "eval"):
         raise ConfigError(f"mode must be 'train' or 'eval', got {cfg.get('mode')!r}")
     _int(cfg.get("seed", 0), "seed", low=-(2**63))

@@ -125,7 +125,8 @@ def ppo_config(cfg: dict[str, Any]) -> PPOConfig:
 def make_training_sim(cfg: dict[str, Any]) -> DQCTSim:
     scen = cfg["scenario"]
     pool = scenarios.stack(
-        scenarios.training_pool(scen["name"], int(scen["pool_size"]), seed=int(cfg["seed"]))
+        scenarios.training_pool(scen["name"], int(scen["pool_size"]), seed=int(cfg["seed"]),
+                                hard_fraction=float(scen.get("hard_fraction", 0.0)))
     )
     return DQCTSim(pool, int(cfg["train"]["num_envs"]), sim_params(cfg), seed=int(cfg["seed"]),
                    device=cfg.get("device", "cpu"), context=lower_context(cfg["lower"]))
@@ -301,9 +302,11 @@ def write_metrics(path: Path, history: list[dict[str, float]]) -> None:
 
 
 def validation_set(cfg: dict[str, Any]) -> list[scenarios.Layout]:
-    """Held-out maps for checkpoint selection: a training stream no pool ever uses."""
-    n = int(cfg["train"]["val_instances"])
-    return scenarios.training_pool(cfg["scenario"]["name"], n, seed=VALIDATION_SEED)
+    """Held-out maps for checkpoint selection: a training stream no pool ever uses, with
+    the training pool's share of hard-regime instances."""
+    n, scen = int(cfg["train"]["val_instances"]), cfg["scenario"]
+    return scenarios.training_pool(scen["name"], n, seed=VALIDATION_SEED,
+                                   hard_fraction=float(scen.get("hard_fraction", 0.0)))
 
 
 def _tensorboard(run_dir: Path, purge_step: int | None = None):

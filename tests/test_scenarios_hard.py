@@ -102,6 +102,29 @@ def test_hard_split_disjoint_from_standard_and_training(name, stored):
     assert len(hard_keys) == S.TEST_SET_SIZE
     assert not hard_keys & {_key(p) for p in S.test_set_params(name)}
     assert not hard_keys & {_key(p) for p in S.training_params(name, 1000, seed=0)}
+    mixed = S.training_params(name, 1000, seed=0, hard_fraction=1.0)
+    assert not hard_keys & {_key(p) for p in mixed}
+
+
+@pytest.mark.parametrize("name", S.SCENARIOS)
+def test_training_pool_hard_fraction(name):
+    """A pool's hard share comes from the hard regime on its own stream, after the
+    standard instances, which stay those of the plain pool."""
+    plain = S.training_params(name, 40, seed=3)
+    mixed = S.training_params(name, 40, seed=3, hard_fraction=0.25)
+    assert len(mixed) == 40
+    assert [_key(p) for p in mixed[:30]] == [_key(p) for p in plain[:30]]
+    std_keys = {_key(p) for p in S.training_params(name, 200, seed=3)}
+    assert not {_key(p) for p in mixed[30:]} & std_keys
+    # the hard regime's widths: no side-by-side-wide neck / second corridor
+    if name == "forward":
+        assert all(p["w_narrow"] < TEAM.side_by_side_width for p in mixed[30:])
+        assert sum(p["w_narrow"] < TEAM.side_by_side_width for p in mixed[:30]) < 30
+    else:
+        assert all(min(p["w1"], p["w2"]) < 1.02 for p in mixed[30:])  # module docstring
+    assert S.training_params(name, 40, seed=3, hard_fraction=0.0) == plain
+    with pytest.raises(ValueError, match="hard_fraction"):
+        S.training_params(name, 4, hard_fraction=1.5)
 
 
 # ----------------------------------------------------------------------------- content

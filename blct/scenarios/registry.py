@@ -4,9 +4,10 @@ Seed streams (``k`` is the scenario's index in :data:`SCENARIOS`): instance ``i`
 *standard test* set of a scenario is drawn from ``np.random.SeedSequence([k, 1, i])``;
 instance ``i`` of a *training* pool with seed ``s`` from ``np.random.SeedSequence([k, 0, s,
 i])``; candidate ``a`` of instance ``i`` of the *hard test* split from
-``np.random.SeedSequence([k, 2, i, a])`` with the generators' ``"hard"`` regime. The spawn
-keys differ in their second word, so no training pool ever replays a test instance's
-stream, and training never draws from the hard regime.
+``np.random.SeedSequence([k, 2, i, a])`` with the generators' ``"hard"`` regime; the
+hard-regime share of a training pool (``hard_fraction`` of :func:`training_params`, 0 by
+default) from ``np.random.SeedSequence([k, 3, s, j])``. The spawn keys differ in their
+second word, so no training pool ever replays a test instance's stream (standard or hard).
 
 The standard test sets' parameters are also stored in ``blct/data/scenario_test_sets.json``
 (written by :func:`write_test_set_json`), and a test checks that the code regenerates them
@@ -117,17 +118,33 @@ def _rng(name: str, *words: int) -> np.random.Generator:
     return np.random.default_rng(np.random.SeedSequence([SCENARIOS.index(name), *words]))
 
 
-def training_params(name: str, size: int, seed: int = 0) -> list[dict[str, Any]]:
-    """Parameters of training instances ``0..size-1`` of pool ``seed`` (no fields built)."""
+def training_params(
+    name: str, size: int, seed: int = 0, hard_fraction: float = 0.0
+) -> list[dict[str, Any]]:
+    """Parameters of the ``size`` instances of training pool ``seed`` (no fields built).
+
+    ``hard_fraction`` of them (rounded) are drawn from the generators' ``"hard"`` regime
+    (stream ``[k, 3, seed, j]``, never a hard-test stream) and come after the standard
+    ones, so ``hard_fraction = 0`` is the standard pool as before, instance for instance.
+    Hard-regime training instances are not verified by the planner: a few are unsolvable.
+    """
     _module(name)
     if seed < 0:
         raise ValueError("seed must be non-negative")
-    return [sample_params(name, _rng(name, 0, seed, i)) for i in range(size)]
+    if not 0.0 <= float(hard_fraction) <= 1.0:
+        raise ValueError(f"hard_fraction must be in [0, 1], got {hard_fraction!r}")
+    n_hard = int(round(float(hard_fraction) * size))
+    std = [sample_params(name, _rng(name, 0, seed, i)) for i in range(size - n_hard)]
+    hard = [sample_params(name, _rng(name, 3, seed, j), regime="hard") for j in range(n_hard)]
+    return std + hard
 
 
-def training_pool(name: str, size: int, seed: int = 0) -> list[Layout]:
-    """``size`` training layouts of scenario ``name`` from training stream ``seed``."""
-    return [from_params(p) for p in training_params(name, size, seed)]
+def training_pool(
+    name: str, size: int, seed: int = 0, hard_fraction: float = 0.0
+) -> list[Layout]:
+    """``size`` training layouts of scenario ``name`` from training stream ``seed``
+    (``hard_fraction`` of them from the hard regime, see :func:`training_params`)."""
+    return [from_params(p) for p in training_params(name, size, seed, hard_fraction)]
 
 
 def hard_candidate_params(name: str, index: int, attempt: int) -> dict[str, Any]:
