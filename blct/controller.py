@@ -181,6 +181,15 @@ def _prepare(state, last_cmd, velocity, index, frames, corners, wall_mask, goal,
     (float32, as the simulator writes them)."""
     B = state.shape[0]
     rows = np.arange(B)
+    for b in range(B):  # finite inputs only (else nothing is computed: False)
+        ok = True
+        for i in range(5):
+            ok = ok and math.isfinite(state[b, i]) and math.isfinite(last_cmd[b, i])
+        for k in range(2):
+            for i in range(3):
+                ok = ok and math.isfinite(velocity[b, k, i])
+        if not ok:
+            return False
     # the simulator's float32 state, command and lag state (inputs are rounded as it does)
     state = state.astype(np.float32).astype(np.float64)
     last_cmd = last_cmd.astype(np.float32).astype(np.float64)
@@ -206,49 +215,45 @@ def _prepare(state, last_cmd, velocity, index, frames, corners, wall_mask, goal,
             for i in range(D):
                 x = np.float32((np.float64(obs[b, i]) - norm[0, i]) / norm[1, i])
                 obs[b, i] = min(max(x, -clip), clip)
+    return True
 
 
 @njit(cache=True, fastmath=True)
-def _affine(Wt, bias, a, acc, n_in, n_out):
-    """``acc[:n_out] = bias + Wtᵀ a[:n_in]`` (``Wt`` the flat (in, out) matrix)."""
+def _layer(W, bias, a, acc, n_in, n_out):
+    """``acc[:n_out] = bias + Wᵀ a[:n_in]`` for the transposed matrix ``W (in, out)``."""
     for o in range(n_out):
         acc[o] = bias[o]
     for i in range(n_in):
         x = a[i]
-        row = Wt[i * n_out:(i + 1) * n_out]
+        row = W[i]
         for o in range(n_out):
             acc[o] += row[o] * x
 
 
 @njit(cache=True, fastmath=True)
-def _mlp(obs, weights, ip, fp, y):
+def _mlp(obs, weights, biases, ip, fp, y):
     """The actor's mean ``y = actor(obs) · action_scale`` (tanh MLP, float64 arithmetic on
-    the float32 weights; ``weights`` flat, per layer its transposed (in, out) matrix then
-    its bias, so the inner loop runs over outputs: independent lanes, vectorised without
-    reassociating any sum). ``fastmath`` only lets tanh's and the sums' rounding differ
-    at 1e-16, far below the float32 inputs'."""
+    the float32 weights). ``weights (L, in, out)``: each layer's matrix transposed (zero
+    padded to the widest layer), so the inner loop runs over outputs — independent lanes,
+    vectorised without reassociating a sum; ``biases (L, out)``. ``fastmath`` only lets
+    tanh round differently, at 1e-16, far below the float32 inputs' rounding."""
     n_layers = ip[_I_LAYERS]
-    width = 0
-    for i in range(n_layers + 1):
-        width = max(width, ip[_I_SIZES + i])
-    a = np.empty(width)
+    width = weights.shape[2]
+    a = np.zeros(max(width, weights.shape[1]))
     acc = np.empty(width)
     for b in range(obs.shape[0]):
         n_in = ip[_I_SIZES]
         for i in range(n_in):
             a[i] = obs[b, i]
-        off = 0
         for layer in range(n_layers):
             n_out = ip[_I_SIZES + layer + 1]
-            bias = off + n_out * n_in
-            _affine(weights[off:bias], weights[bias:bias + n_out], a, acc, n_in, n_out)
+            _layer(weights[layer], biases[layer], a, acc, n_in, n_out)
             if layer < n_layers - 1:
                 for o in range(n_out):
                     a[o] = math.tanh(acc[o])
             else:
                 for o in range(n_out):
                     a[o] = acc[o]
-            off = bias + n_out
             n_in = n_out
         for i in range(5):
             y[b, i] = _f32(_f32(a[i]) * fp[_F_POLICY_SCALE + i])
@@ -313,21 +318,23 @@ def _project(y, G, h, fp, ip, z, status):
 
 @njit(cache=True, fastmath=FAST)
 def decide_batch(state, last_cmd, velocity, index, frames, corners, wall_mask, goal, fields,
-                 origins, resolution, rays, ray_box, fp, ip, norm, weights, obs, G, h, y, z,
-                 status):
+                 origins, resolution, rays, ray_box, fp, ip, norm, weights, biases, obs, G, h,
+                 y, z, status):
     """One decision for every team in one compiled call: :func:`_prepare`, :func:`_mlp`,
-    :func:`_project`."""
-    _prepare(state, last_cmd, velocity, index, frames, corners, wall_mask, goal, fields,
-             origins, resolution, rays, ray_box, fp, ip, norm, obs, G, h)
-    _mlp(obs, weights, ip, fp, y)
+    :func:`_project`. False (nothing computed) if an input is not finite."""
+    if not _prepare(state, last_cmd, velocity, index, frames, corners, wall_mask, goal,
+                    fields, origins, resolution, rays, ray_box, fp, ip, norm, obs, G, h):
+        return False
+    _mlp(obs, weights, biases, ip, fp, y)
     _project(y, G, h, fp, ip, z, status)
+    return True
 
 
 @njit(cache=True, fastmath=FAST)
 def prepare_batch(state, last_cmd, velocity, index, frames, corners, wall_mask, goal, fields,
                   origins, resolution, rays, ray_box, fp, ip, norm, obs, G, h):
     """:func:`_prepare` alone (for an actor run outside: ONNX Runtime, torch)."""
-    _prepare(state, last_cmd, velocity, index, frames, corners, wall_mask, goal, fields,
+    return _prepare(state, last_cmd, velocity, index, frames, corners, wall_mask, goal, fields,
              origins, resolution, rays, ray_box, fp, ip, norm, obs, G, h)
 
 
@@ -417,10 +424,15 @@ class Actor:
     def sizes(self) -> list[int]:
         return [self.weights[0][0].shape[1]] + [w.shape[0] for w, _ in self.weights]
 
-    def flat(self) -> np.ndarray:
-        """Per layer its transposed (in, out) matrix, then its bias (:func:`_mlp`)."""
-        return np.concatenate([np.concatenate([w.T.ravel(), b]) for w, b in self.weights]
-                              ).astype(np.float64)
+    def padded(self) -> tuple[np.ndarray, np.ndarray]:
+        """``(weights (L, in, out), biases (L, out))`` in float64, each layer's matrix
+        transposed and zero-padded to the widest layer (:func:`_mlp`)."""
+        L, wide = len(self.weights), max(self.sizes)
+        W, b = np.zeros((L, wide, wide)), np.zeros((L, wide))
+        for i, (w, bias) in enumerate(self.weights):
+            W[i, :w.shape[1], :w.shape[0]] = w.T
+            b[i, :bias.shape[0]] = bias
+        return W, b
 
     def torch_module(self) -> torch.nn.Sequential:
         layers: list[torch.nn.Module] = []
@@ -527,7 +539,7 @@ class Controller:
         if obs_rms is not None:
             self.norm[0] = obs_rms["mean"].double().numpy()
             self.norm[1] = torch.sqrt(obs_rms["var"].double() + 1e-8).numpy()
-        self.weights = actor.flat()
+        self.weights, self.biases = actor.padded()
         rd = ray_directions(params)
         self.ray_box = rd[:, 0].long().numpy().copy()
         angle = rd[:, 1].double().numpy()
@@ -627,8 +639,6 @@ class Controller:
             raise ControllerError("set the map first: controller.set_map(layout) (or "
                                   "set_maps(layouts) for batch)")
         B = st.shape[0]
-        if not (np.isfinite(st).all() and np.isfinite(vel).all() and np.isfinite(last).all()):
-            raise ValueError("state, velocity and last_cmd must be finite")
         if B > 1 or idx[0] != 0:
             if idx.min() < 0 or idx.max() >= len(mp):
                 raise ValueError(f"map indices must lie in 0..{len(mp) - 1}")
@@ -642,15 +652,19 @@ class Controller:
             self.ip[_I_MAX_STEPS] = 3 * (mp.rows + 5)  # as bilevel.native._solve_active_set
         obs, G, h, y, z, status = bufs
         if self.backend == "numpy":
-            decide_batch(st, last, vel, idx, mp.frames, mp.corners, mp.wall_mask, mp.goal,
+            ok = decide_batch(st, last, vel, idx, mp.frames, mp.corners, mp.wall_mask, mp.goal,
                          mp.fields, mp.origins, mp.resolution, self.rays, self.ray_box,
-                         self.fp, self.ip, self.norm, self.weights, obs, G, h, y, z, status)
+                         self.fp, self.ip, self.norm, self.weights, self.biases, obs, G, h, y, z,
+                         status)
         else:
-            prepare_batch(st, last, vel, idx, mp.frames, mp.corners, mp.wall_mask, mp.goal,
-                          mp.fields, mp.origins, mp.resolution, self.rays, self.ray_box,
-                          self.fp, self.ip, self.norm, obs, G, h)
-            y[:] = self._actor_mean(obs)
-            project_batch(y, G, h, self.fp, self.ip, z, status)
+            ok = prepare_batch(st, last, vel, idx, mp.frames, mp.corners, mp.wall_mask,
+                               mp.goal, mp.fields, mp.origins, mp.resolution, self.rays,
+                               self.ray_box, self.fp, self.ip, self.norm, obs, G, h)
+            if ok:
+                y[:] = self._actor_mean(obs)
+                project_batch(y, G, h, self.fp, self.ip, z, status)
+        if not ok:
+            raise ValueError("state, velocity and last_cmd must be finite")
         out = z.copy()
         self.status = status.copy()
         if self.fallback == "solver" and self.uses_qp and status.any():

@@ -1,0 +1,222 @@
+"""Per-decision latency of one team's decision at batch one: the training-time path against
+the onboard controller (blct.controller) on its three actor backends. One thread.
+
+A decision is measured state → command: observation and lower-level rows, normalised
+observation, the actor's mean, the QP solve, the command. Paths:
+
+- ``training-time (torch)``: ``DQCTSim.observe_at`` + ``PPO.predict`` (policy mean +
+  ``QPLayer``), batch one: what evaluation runs today;
+- ``controller numpy``: ``Controller(backend="numpy")``, one compiled call (the lean path);
+- ``controller onnx``: ``Controller(backend="onnx")``: compiled observation/rows, ONNX
+  Runtime actor (one intra-op thread), compiled solve (skipped without the deploy extra);
+- ``controller torch``: ``Controller(backend="torch")``: the same with the actor in torch.
+
+The states are those of a test-set rollout of the training-time path (first
+``--instances`` instances of the scenario, ``--steps`` steps, commands + 0.3·N(0, 1) so the
+states spread towards the walls); every path decides at every state, the paths
+interleaved per repeat so that load on the machine hits all of them alike. Wall time
+(``perf_counter_ns``) and CPU time of the thread (``thread_time_ns``) per decision;
+percentiles per repeat, then the median over ``--repeats`` repeats.
+
+    .venv/bin/python bench/deploy.py                              # stand-in checkpoints
+    .venv/bin/python bench/deploy.py --checkpoint runs/left/qp-detached/<time> [...]
+
+Without ``--checkpoint`` two stand-in checkpoints are made (the default architecture, an
+untrained actor whose output is scaled so commands reach the limits and the walls; the
+ideal world, and go1 with the robust lower level). Writes ``results/deploy/bench.md``
+and ``bench.json``.
+"""
+
+from __future__ import annotations
+
+import os
+
+for _var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "NUMBA_NUM_THREADS"):
+    os.environ.setdefault(_var, "1")
+
+import argparse  # noqa: E402
+import json  # noqa: E402
+import platform  # noqa: E402
+import statistics  # noqa: E402
+import sys  # noqa: E402
+import tempfile  # noqa: E402
+import time  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+import numpy as np  # noqa: E402
+import torch  # noqa: E402
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "tests"))
+
+from controller_cases import GO1_ROBUST, make_checkpoint, training_path  # noqa: E402
+
+from blct import scenarios  # noqa: E402
+from blct.controller import CERTIFIED, Controller  # noqa: E402
+from blct.sim import DQCTSim  # noqa: E402
+from blct.train import evaluation_ppo, load_checkpoint, sim_params  # noqa: E402
+
+PATHS = ("training-time (torch)", "controller numpy", "controller onnx", "controller torch")
+
+
+def world_label(cfg: dict) -> str:
+    p = sim_params(cfg)
+    world = "go1" if p.locomotion.active else "ideal"
+    robust = p.lower.predict_lag or p.lower.tube > 0
+    return f"{cfg['scenario']['name']}, {world}" + (", robust lower level" if robust else "")
+
+
+def deciders(ckpt: Path, layout, params, ppo):
+    """Per path a ``(set_map(layout), decide(state, velocity, last_cmd))`` pair."""
+    out = {}
+    sim = DQCTSim(scenarios.stack([layout]), 1, params, fixed_assignment=True)
+    sim.reset(seed=0)
+    zero = torch.zeros(1, dtype=torch.long)
+
+    def training(st, vel, last):
+        obs, ctx = sim.observe_at(torch.from_numpy(st).float()[None],
+                                  torch.from_numpy(last).float()[None], zero,
+                                  torch.from_numpy(vel).float()[None])
+        return ppo.predict(obs, ctx)[0].numpy()
+
+    out[PATHS[0]] = training
+    for backend, name in zip(("numpy", "onnx", "torch"), PATHS[1:], strict=True):
+        try:
+            ctl = Controller.load(ckpt, backend=backend, map=layout)
+        except ImportError:
+            continue
+        out[name] = (lambda c: (lambda st, vel, last: c(st, vel, last_cmd=last)))(ctl)
+        out[name].controller = ctl
+    return out
+
+
+def bench_checkpoint(ckpt: Path, instances: int, steps: int, repeats: int) -> dict:
+    ckpt = ckpt if ckpt.suffix == ".pt" else _best(ckpt)
+    blob = load_checkpoint(ckpt)
+    cfg = {**blob["config"], "device": "cpu"}
+    ppo, params = evaluation_ppo(cfg, blob), sim_params(cfg)
+    r = training_path(ckpt, num=instances, steps=steps, noise=0.3, seed=0)
+    layouts = r["layouts"]
+    by_map = [np.nonzero(r["index"] == k)[0] for k in range(len(layouts))]
+    per_map = [deciders(ckpt, lay, params, ppo) for lay in layouts]
+    names = [n for n in PATHS if n in per_map[0]]
+    # warm-up (compiles, caches), and the agreement of every path with the training one
+    agree, stopped = {n: 0.0 for n in names}, 0
+    for k, rows in enumerate(by_map):
+        for i in rows:
+            args = (r["state"][i], r["velocity"][i], r["last_cmd"][i])
+            ref = per_map[k][PATHS[0]](*args)
+            for n in names:
+                z = per_map[k][n](*args)
+                ctl = getattr(per_map[k][n], "controller", None)
+                if ctl is not None and ctl.status[0] != CERTIFIED:
+                    stopped += n == PATHS[1]
+                    continue
+                agree[n] = max(agree[n], float(np.abs(z - ref).max()))
+    wall = {n: [] for n in names}
+    cpu = {n: [] for n in names}
+    for _ in range(repeats):
+        for n in names:
+            w, c = [], []
+            for k, rows in enumerate(by_map):
+                decide = per_map[k][n]
+                for i in rows:
+                    args = (r["state"][i], r["velocity"][i], r["last_cmd"][i])
+                    t0, c0 = time.perf_counter_ns(), time.thread_time_ns()
+                    decide(*args)
+                    c1, t1 = time.thread_time_ns(), time.perf_counter_ns()
+                    w.append(t1 - t0)
+                    c.append(c1 - c0)
+            wall[n].append(np.array(w) / 1e3)
+            cpu[n].append(np.array(c) / 1e3)
+
+    def stats(runs):
+        per = [{"p50": float(np.percentile(x, 50)), "p99": float(np.percentile(x, 99)),
+                "max": float(x.max()), "mean": float(x.mean())} for x in runs]
+        return {k: statistics.median(p[k] for p in per) for k in per[0]} | {
+            "p50_runs": [round(p["p50"], 2) for p in per]}
+
+    return {"checkpoint": str(ckpt), "world": world_label(cfg), "decisions": int(len(r["state"])),
+            "hidden": list(cfg["train"]["hidden"]), "stopped": int(stopped),
+            "max_abs_diff_vs_training": agree,
+            "paths": {n: {"wall_us": stats(wall[n]), "cpu_us": stats(cpu[n])} for n in names}}
+
+
+def _best(folder: Path) -> Path:
+    for name in ("best.pt", "last.pt"):
+        if (folder / "checkpoints" / name).is_file():
+            return folder / "checkpoints" / name
+    raise SystemExit(f"{folder}: no checkpoints/best.pt or last.pt")
+
+
+def markdown(results: list[dict], meta: dict) -> str:
+    lines = ["# One decision for one team at batch one (µs)", "",
+             f"{meta['cpu']}, Python {meta['python']}, torch {meta['torch']}, one thread; "
+             f"{meta['repeats']} repeats, median over repeats of each percentile. Wall time "
+             "and the thread's CPU time per decision. Regenerate: `" + meta["command"] + "`.",
+             ""]
+    for res in results:
+        lines += [f"## {res['world']} — actor {res['hidden']}, {res['decisions']} states "
+                  f"(test-set rollout)", "",
+                  f"checkpoint `{res['checkpoint']}`; lean path stopped (not certified) at "
+                  f"{res['stopped']} of {res['decisions']} states.", "",
+                  "| path | wall p50 | wall p99 | wall max | CPU p50 | CPU p99 | CPU max | "
+                  "max \\|Δ command\\| vs training path |", "|---|---|---|---|---|---|---|---|"]
+        for n, p in res["paths"].items():
+            w, c = p["wall_us"], p["cpu_us"]
+            diff = res["max_abs_diff_vs_training"][n]
+            lines.append(f"| {n} | {w['p50']:.1f} | {w['p99']:.1f} | {w['max']:.0f} | "
+                         f"{c['p50']:.1f} | {c['p99']:.1f} | {c['max']:.0f} | {diff:.1e} |")
+        lines.append("")
+    return "\n".join(lines)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--checkpoint", action="append", type=Path,
+                    help="run folder or .pt (repeatable); default: two stand-in checkpoints")
+    ap.add_argument("--instances", type=int, default=10)
+    ap.add_argument("--steps", type=int, default=60)
+    ap.add_argument("--repeats", type=int, default=5)
+    ap.add_argument("--out", type=Path, default=ROOT / "results" / "deploy")
+    args = ap.parse_args()
+    torch.set_num_threads(1)
+    ckpts = args.checkpoint
+    tmp = None
+    if not ckpts:
+        tmp = tempfile.TemporaryDirectory()
+        ckpts = [make_checkpoint(Path(tmp.name) / "ideal.pt", hidden=(128, 128)),
+                 make_checkpoint(Path(tmp.name) / "go1r.pt", GO1_ROBUST, seed=1,
+                                 hidden=(128, 128))]
+    results = []
+    for c in ckpts:
+        res = bench_checkpoint(c, args.instances, args.steps, args.repeats)
+        if tmp is not None:
+            res["checkpoint"] = f"stand-in ({c.name}: untrained, output scaled)"
+        results.append(res)
+        for n, p in res["paths"].items():
+            print(f"{res['world']:40s} {n:22s} wall p50 {p['wall_us']['p50']:7.1f} "
+                  f"p99 {p['wall_us']['p99']:7.1f} max {p['wall_us']['max']:8.0f} | cpu p50 "
+                  f"{p['cpu_us']['p50']:7.1f} p99 {p['cpu_us']['p99']:7.1f} µs")
+    meta = {"cpu": _cpu(), "python": platform.python_version(), "torch": torch.__version__,
+            "repeats": args.repeats, "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
+            "command": "python bench/deploy.py " + " ".join(sys.argv[1:])}
+    args.out.mkdir(parents=True, exist_ok=True)
+    (args.out / "bench.md").write_text(markdown(results, meta))
+    (args.out / "bench.json").write_text(json.dumps({"meta": meta, "results": results},
+                                                    indent=1))
+    print(f"wrote {args.out / 'bench.md'}")
+
+
+def _cpu() -> str:
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip() + f" ({os.cpu_count()} cores)"
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
+
+
+if __name__ == "__main__":
+    main()
