@@ -20,8 +20,13 @@ mode, 1 s budget), both tracked by the shared :class:`~blct.baselines.PathTracke
 
 Planning time is :func:`blct.evaluate.evaluate`'s convention on **one thread**
 (``torch.set_num_threads(1)``): the wall time the controller spends producing the team's
-actions, summed per episode (one batched call per step over the active instances is
-charged equally to them), plus, for the planners, the up-front planning query.
+actions, summed per episode, plus, for the planners, the up-front planning query. Table
+I's column is measured at **batch one** (each instance evaluated alone, as one team runs
+it and the paper measured it; :func:`planning_time_alone`), the learned methods through
+the onboard controller (:mod:`blct.controller`, the same commands as the training-time
+path; its ``fallback="solver"`` for the rare uncertified solves) — when ``alone`` is on;
+the batched convention (one batched call per step over the active instances, charged
+equally to them) is beside it in the timing table.
 
 Solvability. The geometric pre-check (:mod:`blct.scenarios.solvability`) is conservative;
 the planner-verified tags in ``blct/data/solvability.json`` (written by
@@ -712,8 +717,12 @@ def run_comparison(
                     info["checkpoint"] = str(ckpt)
                     result, ppo, params = run_policy(m, s, ckpt, layouts)
                     controller = policy_controller(ppo)
-                    if alone:
-                        batch1[m][s] = planning_time_alone(lambda i, c=controller: c, s,
+                    if alone:  # one team's decisions: through the onboard controller
+                        from .controller import evaluate_controller
+
+                        onboard = evaluate_controller(ckpt, fallback="solver")
+                        planning_time_alone(lambda i, c=onboard: c, s, layouts[:1], params)
+                        batch1[m][s] = planning_time_alone(lambda i, c=onboard: c, s,
                                                            layouts, params)
                 result.solvable = verified
                 info["wall_time_s"] = time.perf_counter() - t0
@@ -737,16 +746,22 @@ def run_comparison(
     finally:
         torch.set_num_threads(threads)
     wall = time.perf_counter() - start
+    batched = results
+    results = {m: {s: _planning_alone(r, batch1[m].get(s)) for s, r in rs.items()}
+               for m, rs in results.items()}  # Table I: planning at batch one, where measured
     (out / "table1.md").write_text(
         "# Table I: ours (paper)\n\nSuccess over all instances; planning, execution and "
-        "length over successful instances. Planning time per episode on one thread.\n\n"
+        "length over successful instances. Planning time per episode on one thread"
+        + (", each instance alone (batch one; RL and BLCT through the onboard controller, "
+           "blct.controller)" if alone else " (batched)") + ".\n\n"
         + markdown_table(results, scen) + "\n## Success over all and over solvable instances"
         "\n\n" + success_markdown(results, scen)
         + "\n## Planning time per episode (s): batched (Table I) and each instance alone\n\n"
         "*Batched*: evaluate's convention, one batched controller call per step over the "
         "active instances, its time shared among them. *Alone*: each instance evaluated on "
-        "its own, as one team would run it (planners: query + tracking).\n\n"
-        + (timing_markdown(results, batch1, scen) if alone else "(not measured)\n"))
+        "its own, as one team would run it (planners: query + tracking; RL and BLCT: the "
+        "onboard controller, blct.controller).\n\n"
+        + (timing_markdown(batched, batch1, scen) if alone else "(not measured)\n"))
     (out / "table1.csv").write_text(csv_table(results, scen))
     (out / "table1.tex").write_text(latex_table(results, scen))
     box_plots(results, out / "fig3_boxplots.png", scen)
@@ -762,8 +777,9 @@ def run_comparison(
                             "rrtstar": asdict(RRTStarConfig(time_limit=1.0, mode="first"))},
         "paper": PAPER_TABLE_I,
         "results": {m: {s: {**method_metrics(results[m][s]), **extra[m][s],
+                            "planning_batched_s": method_metrics(batched[m][s])["planning_s"],
                             "per_instance": {
-                                **_per_instance(results[m][s]),
+                                **_per_instance(batched[m][s]),
                                 **({"planning_alone_s": batch1[m][s].round(6).tolist()}
                                    if s in batch1[m] else {})}}
                         for s in results[m]} for m in methods},
@@ -771,6 +787,16 @@ def run_comparison(
     summary = _clean(summary)
     (out / "summary.json").write_text(json.dumps(summary, indent=1))
     return summary
+
+
+def _planning_alone(result: EvalResult, alone: np.ndarray | None) -> EvalResult:
+    """``result`` with its per-episode planning times measured at batch one (``alone``,
+    :func:`planning_time_alone`) where they were."""
+    if alone is None:
+        return result
+    import dataclasses
+
+    return dataclasses.replace(result, planning_time=np.asarray(alone, float))
 
 
 def _clean(x: Any) -> Any:

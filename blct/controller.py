@@ -697,6 +697,44 @@ class Controller:
         self.status[idx[usable]] = SOLVER
 
 
+class EvaluateController:
+    """A :class:`Controller` as a :func:`blct.evaluate.evaluate` controller: every step the
+    robots' measured state is read off the simulator (``measure``, not timed: poses, lag
+    states, the commands executed last, the maps) and the controller decides for the whole
+    batch (``decide``, timed) — at batch one exactly one team's onboard decision."""
+
+    def __init__(self, controller: Controller) -> None:
+        self.controller = controller
+        self._layouts: list[Any] | None = None
+
+    def start(self, layouts: Sequence[Any]) -> None:
+        if self._layouts is None or len(self._layouts) != len(layouts) or any(
+                a is not b for a, b in zip(self._layouts, layouts)):
+            self.controller.set_maps(layouts)
+            self._layouts = list(layouts)
+
+    @staticmethod
+    def measure(sim: Any) -> tuple[np.ndarray, ...]:
+        return (sim.state.double().numpy(), sim.robot_velocity().double().numpy(),
+                sim.last_cmd.double().numpy(), sim.index.numpy())
+
+    def decide(self, measured: tuple[np.ndarray, ...]) -> torch.Tensor:
+        return torch.from_numpy(self.controller.batch(*measured)).float()
+
+    def __call__(self, obs: Any, context: Any) -> torch.Tensor:
+        raise TypeError("an onboard controller acts on the measured state: use it through "
+                        "blct.evaluate.evaluate (start / measure / decide)")
+
+
+def evaluate_controller(run_or_checkpoint: str | Path | Controller, **kwargs: Any
+                        ) -> EvaluateController:
+    """:class:`EvaluateController` of a run folder / checkpoint (``kwargs`` for
+    :meth:`Controller.load`) or of a controller."""
+    ctl = (run_or_checkpoint if isinstance(run_or_checkpoint, Controller)
+           else Controller.load(run_or_checkpoint, **kwargs))
+    return EvaluateController(ctl)
+
+
 def _rows(x: Any, tail: tuple[int, ...], name: str) -> np.ndarray:
     a = np.ascontiguousarray(np.asarray(x, np.float64))
     if a.ndim != 1 + len(tail) or a.shape[1:] != tail or a.shape[0] < 1:

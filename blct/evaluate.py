@@ -1,7 +1,11 @@
 """Evaluate a controller on a scenario's fixed test instances (one episode each).
 
 A *controller* is any callable ``(obs, context) -> action`` on a batch; the learned
-policies are wrapped by :func:`policy_controller`. Planning time is the wall time the
+policies are wrapped by :func:`policy_controller`. A controller that acts on what the
+robots measure instead (:func:`blct.controller.evaluate_controller`, the onboard
+controller) offers ``start(layouts)`` (the maps, before the first step), ``measure(sim)``
+(the measured state: poses, lag states, last commands, maps; not timed) and
+``decide(measured) -> action`` (timed). Planning time is the wall time the
 controller spends producing the team's actions (per decision, and summed per episode);
 execution time is simulated time to the goal; path length is the payload centre's.
 Timing, execution time and length are reported over successful episodes.
@@ -109,6 +113,9 @@ def evaluate(
     I = len(layouts)
     sim = DQCTSim(pool, I, params, fixed_assignment=True, device=device, context=context)
     obs, context = sim.reset(seed=seed)
+    measured = hasattr(controller, "decide")  # acts on the measured state (module doc)
+    if measured:
+        controller.start(layouts)
     finished = torch.zeros(I, dtype=torch.bool)
     min_clear = sim.clearance().cpu().numpy().astype(np.float64)
     near = np.zeros(I)
@@ -120,8 +127,9 @@ def evaluate(
     for _ in range(params.max_steps + 1):
         active = ~finished
         n_active = int(active.sum())
+        state = controller.measure(sim) if measured else None
         t0 = time.perf_counter()
-        action = controller(obs, context)
+        action = controller.decide(state) if measured else controller(obs, context)
         elapsed = time.perf_counter() - t0
         planning[active.numpy()] += elapsed / max(n_active, 1)
         decisions[active.numpy()] += 1
