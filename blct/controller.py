@@ -233,7 +233,7 @@ def _layer(W, bias, a, acc, n_in, n_out):
 @njit(cache=True, fastmath=True)
 def _mlp(obs, weights, biases, ip, fp, y):
     """The actor's mean ``y = actor(obs) · action_scale`` (tanh MLP, float64 arithmetic on
-    the float32 weights). ``weights (L, in, out)``: each layer's matrix transposed (zero
+    the float32 weights). ``weights (L, in, out)`` float32: each layer's matrix transposed (zero
     padded to the widest layer), so the inner loop runs over outputs — independent lanes,
     vectorised without reassociating a sum; ``biases (L, out)``. ``fastmath`` only lets
     tanh round differently, at 1e-16, far below the float32 inputs' rounding."""
@@ -425,10 +425,11 @@ class Actor:
         return [self.weights[0][0].shape[1]] + [w.shape[0] for w, _ in self.weights]
 
     def padded(self) -> tuple[np.ndarray, np.ndarray]:
-        """``(weights (L, in, out), biases (L, out))`` in float64, each layer's matrix
-        transposed and zero-padded to the widest layer (:func:`_mlp`)."""
+        """``(weights (L, in, out) float32, biases (L, out) float64)``, each layer's matrix
+        transposed and zero-padded to the widest layer (:func:`_mlp`; float32 as in the
+        checkpoint: half the memory a decision streams through)."""
         L, wide = len(self.weights), max(self.sizes)
-        W, b = np.zeros((L, wide, wide)), np.zeros((L, wide))
+        W, b = np.zeros((L, wide, wide), np.float32), np.zeros((L, wide))
         for i, (w, bias) in enumerate(self.weights):
             W[i, :w.shape[1], :w.shape[0]] = w.T
             b[i, :bias.shape[0]] = bias
