@@ -24,7 +24,7 @@ percentiles per repeat, then the median over ``--repeats`` repeats.
 Without ``--checkpoint`` two stand-in checkpoints are made (the default architecture, an
 untrained actor whose output is scaled so commands reach the limits and the walls; the
 ideal world, and go1 with the robust lower level). Writes ``results/deploy/bench.md``
-and ``bench.json``.
+and ``bench.json`` (``--name`` another stem).
 """
 
 from __future__ import annotations
@@ -49,7 +49,7 @@ import torch  # noqa: E402
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "tests"))
 
-from controller_cases import GO1_ROBUST, make_checkpoint, training_path  # noqa: E402
+from controller_cases import GO1_ROBUST, IDEAL, make_checkpoint, training_path  # noqa: E402
 
 from blct import scenarios  # noqa: E402
 from blct.controller import CERTIFIED, Controller  # noqa: E402
@@ -179,13 +179,14 @@ def main() -> None:
     ap.add_argument("--steps", type=int, default=60)
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--out", type=Path, default=ROOT / "results" / "deploy")
+    ap.add_argument("--name", default="bench", help="file stem of the .md / .json written")
     args = ap.parse_args()
     torch.set_num_threads(1)
     ckpts = args.checkpoint
     tmp = None
     if not ckpts:
         tmp = tempfile.TemporaryDirectory()
-        ckpts = [make_checkpoint(Path(tmp.name) / "ideal.pt", hidden=(128, 128)),
+        ckpts = [make_checkpoint(Path(tmp.name) / "ideal.pt", IDEAL, hidden=(128, 128)),
                  make_checkpoint(Path(tmp.name) / "go1r.pt", GO1_ROBUST, seed=1,
                                  hidden=(128, 128))]
     results = []
@@ -202,10 +203,10 @@ def main() -> None:
             "repeats": args.repeats, "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
             "command": "python bench/deploy.py " + " ".join(sys.argv[1:])}
     args.out.mkdir(parents=True, exist_ok=True)
-    (args.out / "bench.md").write_text(markdown(results, meta))
-    (args.out / "bench.json").write_text(json.dumps({"meta": meta, "results": results},
-                                                    indent=1))
-    print(f"wrote {args.out / 'bench.md'}")
+    (args.out / f"{args.name}.md").write_text(markdown(results, meta))
+    (args.out / f"{args.name}.json").write_text(json.dumps({"meta": meta, "results": results},
+                                                           indent=1))
+    print(f"wrote {args.out / (args.name + '.md')}")
 
 
 def _cpu() -> str:

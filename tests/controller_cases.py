@@ -25,10 +25,13 @@ from blct.train import (
     sim_params,
 )
 
+# Every world spelled out in full (the configuration's defaults may change)
+IDEAL = ["locomotion=ideal", "sim.lower.predict_lag=false", "sim.lower.tube=0.0"]
+GO1_PLAIN = ["locomotion=go1", "sim.lower.predict_lag=false", "sim.lower.tube=0.0"]
 GO1_ROBUST = ["locomotion=go1", "sim.lower.predict_lag=true", "sim.lower.tube=1.0"]
 
 
-def make_checkpoint(path: Path, overrides: list[str] = (), seed: int = 0,
+def make_checkpoint(path: Path, overrides: list[str] = tuple(IDEAL), seed: int = 0,
                     gain: float = 60.0, hidden: tuple[int, ...] = (64, 64)) -> Path:
     """A checkpoint of an untrained policy (scaled output layer, random normaliser)."""
     from bilevel.ppo import PPO

@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-from controller_cases import GO1_ROBUST, make_checkpoint, training_path
+from controller_cases import GO1_PLAIN, GO1_ROBUST, IDEAL, make_checkpoint, training_path
 
 from bilevel.info import FAILED
 from blct import scenarios
@@ -29,10 +29,11 @@ TOL = 1e-6
 def ckpts(tmp_path_factory) -> dict[str, Path]:
     root = tmp_path_factory.mktemp("ckpt")
     return {
-        "ideal": make_checkpoint(root / "ideal" / "checkpoints" / "best.pt"),
+        "ideal": make_checkpoint(root / "ideal" / "checkpoints" / "best.pt", IDEAL),
         "go1_robust": make_checkpoint(root / "go1r" / "best.pt", GO1_ROBUST, seed=1),
-        "go1_plain": make_checkpoint(root / "go1" / "best.pt", ["locomotion=go1"], seed=2),
-        "rl": make_checkpoint(root / "rl" / "best.pt", ["lower=none"], seed=3, gain=20.0),
+        "go1_plain": make_checkpoint(root / "go1" / "best.pt", GO1_PLAIN, seed=2),
+        "rl": make_checkpoint(root / "rl" / "best.pt", [*IDEAL, "lower=none"], seed=3,
+                              gain=20.0),
     }
 
 

@@ -41,7 +41,7 @@ def test_onnx_actor_equals_torch(ckpt, tmp_path):
         assert got.shape == (batch, 5) and got.dtype == np.float32
         np.testing.assert_allclose(got, want, rtol=0, atol=2e-6)
     # and it is the checkpoint's actor, not some other network
-    other = export_onnx(read_checkpoint(make_checkpoint(tmp_path / "o.pt", seed=8,
+    other = export_onnx(read_checkpoint(make_checkpoint(tmp_path / "o.pt", GO1_ROBUST, seed=8,
                                                         hidden=(48, 32)))[1])
     got = onnx_session(other).run(None, {"obs": obs.numpy()})[0]
     assert np.abs(got - want).max() > 1e-2
