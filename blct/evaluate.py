@@ -136,7 +136,7 @@ def evaluate(
         state_before = sim.state.clone()
         obs, _, term, trunc, context, info = sim.step(action)
         done = (term | trunc).cpu() & active
-        clear = _clearance_after_step(sim, info, done, state_before)
+        clear = _clearance_after_step(sim, info, done, state_before, active)
         a = active.numpy()
         min_clear[a] = np.minimum(min_clear[a], clear[a])
         near[a] += clear[a] < NEAR_WALL
@@ -167,19 +167,22 @@ def evaluate(
 
 
 def _clearance_after_step(sim: DQCTSim, info: dict[str, Any], done: Tensor,
-                          state_before: Tensor) -> np.ndarray:
-    """Clearance of the pose each environment reached this step, (I,).
+                          state_before: Tensor, active: Tensor) -> np.ndarray:
+    """Clearance of the pose each active environment reached this step, (I,) (``inf``
+    for the others: their episodes are over and nothing reads them).
 
     Environments that finished were reset by the step; their reached pose is
     ``info["final_state"]`` when the simulator reports it. Without it (older simulators)
     their terminal pose is unknown and the pose before the step stands in for it (a
     collision is counted by the outcome anyway)."""
-    clear = sim.clearance().cpu().numpy().astype(np.float64)
+    clear = np.full(done.shape[0], np.inf)
+    envs = active.nonzero().squeeze(-1)
+    if envs.numel() == 0:
+        return clear
+    state = sim.state[envs].clone()
     if bool(done.any()):
-        envs = done.nonzero().squeeze(-1)
-        now = sim.state.clone()
         final = info.get("final_state")
-        sim.state[envs] = (final[envs] if final is not None else state_before[envs]).to(now)
-        clear[envs.numpy()] = sim.clearance().cpu().numpy()[envs.numpy()]
-        sim.state = now
+        ended = done[envs]
+        state[ended] = (final if final is not None else state_before)[envs[ended]].to(state)
+    clear[envs.numpy()] = sim.clearance(envs, state).cpu().numpy()
     return clear

@@ -426,11 +426,23 @@ class DQCTSim:
         walls, mask, _ = self._instances()
         return any_overlap(self.bodies(), walls, mask)
 
-    def clearance(self) -> Tensor:
-        """Smallest signed distance of any body to any wall, (N,)."""
+    def clearance(self, envs: Tensor | None = None, state: Tensor | None = None) -> Tensor:
+        """Smallest signed distance of any body to any wall, (N,).
+
+        With ``envs`` (indices), only those environments' values ``(len(envs),)``, at the
+        poses ``state`` ``(len(envs), 5)`` when given (e.g. terminal poses of environments
+        the step has reset), else at their current ones; each value equals the one the
+        whole batch gives (elementwise operations only)."""
         walls, mask = self.walls()
+        if envs is None:
+            bodies = self.bodies()
+        else:
+            envs = self._check_envs(envs)
+            walls, mask = walls[envs], mask[envs]
+            st = self.state[envs] if state is None else state.to(self.state)
+            bodies = team_boxes(self._wrap(st), self.params.team)
         # the distance alone (no witnesses): box_box_distance's values at ≈ 40 % of its cost
-        d = box_box_signed_distance(self.bodies()[:, :, None], walls[:, None])
+        d = box_box_signed_distance(bodies[:, :, None], walls[:, None])
         d = torch.where(mask[:, None], d, torch.full_like(d, float("inf")))
         return d.flatten(1).amin(-1)
 
