@@ -235,8 +235,8 @@ def _mlp(obs, weights, biases, ip, fp, y):
     """The actor's mean ``y = actor(obs) · action_scale`` (tanh MLP, float64 arithmetic on
     the float32 weights). ``weights (L, in, out)`` float32: each layer's matrix transposed (zero
     padded to the widest layer), so the inner loop runs over outputs — independent lanes,
-    vectorised without reassociating a sum; ``biases (L, out)``. ``fastmath`` only lets
-    tanh round differently, at 1e-16, far below the float32 inputs' rounding."""
+    vectorised without reassociating a sum; ``biases (L, out)``. ``fastmath`` and the
+    tanh formula only change roundings at 1e-16, far below the float32 inputs'."""
     n_layers = ip[_I_LAYERS]
     width = weights.shape[2]
     a = np.zeros(max(width, weights.shape[1]))
@@ -248,9 +248,10 @@ def _mlp(obs, weights, biases, ip, fp, y):
         for layer in range(n_layers):
             n_out = ip[_I_SIZES + layer + 1]
             _layer(weights[layer], biases[layer], a, acc, n_in, n_out)
-            if layer < n_layers - 1:
-                for o in range(n_out):
-                    a[o] = math.tanh(acc[o])
+            if layer < n_layers - 1:  # tanh = expm1(2x) / (expm1(2x) + 2): 2.5x libm's
+                for o in range(n_out):  # tanh here, within 4e-16 of it (x ≤ 20: no overflow)
+                    e = math.expm1(2.0 * min(acc[o], 20.0))
+                    a[o] = e / (e + 2.0)
             else:
                 for o in range(n_out):
                     a[o] = acc[o]
