@@ -51,10 +51,10 @@ class LowerParams:
     omega_payload_max: float = 1.0  # limit on the payload's turn rate (rad/s)
     # barrier rows for the velocity the robots will execute under the world's nominal
     # locomotion lag, (1 − g)·u + g·v(z), u the lag state (blct.robust_lower); off: for z
-    predict_lag: bool = False
+    predict_lag: bool = True
     # noise tube k ≥ 0: keep d_safe + k·Δt·σ_v from walls, σ_v the world preset's
     # unpredictable velocity error (noise, sway, bias/drift share; blct.robust_lower)
-    tube: float = 0.0
+    tube: float = 1.0
 
     def __post_init__(self) -> None:
         _positive(self, "alpha", "d_safe", "yaw_weight", "omega_payload_max")

@@ -43,10 +43,26 @@ def compose(overrides: Sequence[str] = ()) -> dict[str, Any]:
     return plain
 
 
+#: The plain tracking model's keys (lag and white noise, DESIGN §7).
+TRACKING_KEYS = ("sim.tracking_tau", "sim.tracking_noise")
+
+
 def legacy_overrides(overrides: Sequence[str]) -> list[str]:
-    """``+sim.x=v`` (the documented form while ``sim`` was an empty node) as ``++sim.x=v``:
-    every ``sim`` key now exists, where a plain ``+`` would be refused by Hydra."""
-    return ["+" + o if o.startswith("+sim.") else o for o in overrides]
+    """Command-line forms documented before today's defaults, with their old meaning.
+
+    * ``+sim.x=v`` (the form while ``sim`` was an empty node) becomes ``++sim.x=v``: every
+      ``sim`` key now exists, where a plain ``+`` would be refused by Hydra.
+    * ``sim.tracking_tau`` / ``sim.tracking_noise`` set without a ``locomotion=`` choice
+      select the plain tracking model *instead of* the default training world (the
+      ``go1`` preset), i.e. ``locomotion=ideal`` is added; with an explicit
+      ``locomotion=`` both models are asked for, which the simulator refuses.
+    """
+    out = ["+" + o if o.startswith("+sim.") else o for o in overrides]
+    keys = [o.lstrip("+").partition("=")[0] for o in out]
+    if any(k in TRACKING_KEYS for k in keys) and not any(
+            k == "locomotion" or k.startswith("locomotion.") for k in keys):
+        out.append("locomotion=ideal")
+    return out
 
 
 def resume_folder(resume: str | Path) -> Path:

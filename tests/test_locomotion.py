@@ -109,7 +109,10 @@ def test_locomotion_group_composes_and_overrides():
     cfg = compose([*base, "locomotion=go1_rough", "sim.locomotion.tau=[0.3,0.3,0.3]"])
     loco = SimParams.from_dict(cfg["sim"]).locomotion
     assert loco.tau == (0.3, 0.3, 0.3) and loco.noise == preset("go1_rough").noise
-    assert SimParams.from_dict(compose(base)["sim"]).locomotion == preset("ideal")
+    # the default run trains in the go1 world; locomotion=ideal is the exact one
+    assert SimParams.from_dict(compose(base)["sim"]).locomotion == preset("go1")
+    ideal = compose([*base, "locomotion=ideal"])
+    assert SimParams.from_dict(ideal["sim"]).locomotion == preset("ideal")
     # the plain tracking model still composes alone, and is refused beside a preset
     assert SimParams.from_dict(compose([*base, "sim.tracking_tau=0.2"])["sim"]).tracking
     with pytest.raises(ConfigError, match="not both"):

@@ -52,6 +52,19 @@ def test_sim_fields_are_set_without_plus():
     validate(cfg)
 
 
+def test_plain_tracking_replaces_the_default_training_world():
+    """The default run trains under the go1 preset; sim.tracking_* alone keeps its
+    documented meaning (plain lag / noise in an otherwise exact world)."""
+    from blct.locomotion import preset
+
+    assert SimParams.from_dict(compose(BASE)["sim"]).locomotion == preset("go1")
+    params = SimParams.from_dict(compose([*BASE, "sim.tracking_noise=0.1"])["sim"])
+    assert params.tracking_noise == 0.1 and params.locomotion == preset("ideal")
+    both = compose([*BASE, "locomotion=go1", "sim.tracking_tau=0.2"])
+    with pytest.raises(ValueError, match="not both"):
+        SimParams.from_dict(both["sim"])
+
+
 def test_train_fields_once_hidden_from_hydra_are_settable():
     cfg = compose([*BASE, "train.target_kl=0.02", "train.anneal_lr=false", "train.adam_eps=1e-6"])
     made = ppo_config(cfg)

@@ -8,7 +8,7 @@ defaults:
   - lower: qp
   - train: default
   - sim: default
-  - locomotion: ideal
+  - locomotion: go1    # the training world (domain-randomised Go1 tracking); ideal: exact
   - _self_
 
 mode: train          # train | eval

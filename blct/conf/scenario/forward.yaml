@@ -2,4 +2,4 @@
 # evaluation on its 100 fixed test instances (never drawn in training).
 name: forward
 pool_size: 256       # training instances generated once and drawn at every reset
-hard_fraction: 0.0   # share of the pool drawn from the hard regime (own seed stream)
+hard_fraction: 0.3   # share of the pool drawn from the hard regime (own seed stream)

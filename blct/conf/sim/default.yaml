@@ -26,8 +26,8 @@ lower:
   yaw_weight: 0.05
   walls_per_body: 2
   omega_payload_max: 1.0
-  predict_lag: false  # barrier rows for the executed (lagged) velocity (blct.robust_lower)
-  tube: 0.0           # noise tube k: keep d_safe + k·Δt·σ_v from walls (blct.robust_lower)
+  predict_lag: true   # barrier rows for the executed (lagged) velocity (blct.robust_lower)
+  tube: 1.0           # noise tube k: keep d_safe + k·Δt·σ_v from walls (blct.robust_lower)
 reward:
   time_penalty: 0.02
   progress: 10.0
