@@ -35,7 +35,16 @@ to ≤ 1e-6 (tests/test_controller.py): where it rounds to float32 (observation,
 normalised observation, QP data) this does too.
 
 The last command (part of the observation) is kept by the controller: after a call it is
-the command returned (zeros after :meth:`reset`); ``last_cmd=`` overrides it.
+the command returned (zeros after :meth:`reset`); ``last_cmd=`` overrides it. Without a
+lower level (a ``lower=none`` run) the command is the actor's mean, as the training-time
+path hands it to the simulator (which saturates it to the robots' limits).
+
+Not thread-safe: an instance reuses its buffers (one per thread). The compiled functions
+call the simulator's and the solver's kernels, and numba's on-disk cache does not notice
+changes in another file (its documented limitation): :func:`_drop_stale_cache` removes
+this module's cached code at import whenever one of those files changed since it was
+compiled (``blct/step_kernels.py``, ``blct/kernels.py``, ``bilevel/active_set.py``,
+``bilevel/kernels.py``; numba's default cache folder ``blct/__pycache__``).
 """
 
 from __future__ import annotations
@@ -58,6 +67,32 @@ from .config import SimParams
 from .kernels import FAST
 from .lower_level import FAR, H_CAP, check_reach, objective_matrix
 from .step_kernels import _observe_context_range
+
+
+def _drop_stale_cache() -> None:
+    """Delete this module's numba cache files when a file whose kernels it inlines changed
+    (size or mtime) since the stamp was written; then write the stamp."""
+    import bilevel
+
+    here = Path(__file__).resolve()
+    deps = [here.parent / "step_kernels.py", here.parent / "kernels.py",
+            Path(bilevel.__file__).resolve().parent / "active_set.py",
+            Path(bilevel.__file__).resolve().parent / "kernels.py"]
+    cache = here.parent / "__pycache__"
+    try:
+        stamp = ";".join(f"{p.name}:{p.stat().st_size}:{p.stat().st_mtime_ns}" for p in deps)
+        mark = cache / "controller.deps"
+        if mark.is_file() and mark.read_text() == stamp:
+            return
+        for f in cache.glob("controller.*.nb[ci]"):
+            f.unlink(missing_ok=True)
+        cache.mkdir(exist_ok=True)
+        mark.write_text(stamp)
+    except OSError:  # a read-only install: numba caches elsewhere, or not at all
+        pass
+
+
+_drop_stale_cache()
 
 BACKENDS = ("numpy", "onnx", "torch")
 FALLBACKS = ("stop", "solver")
