@@ -470,10 +470,13 @@ class NativeSolution:
 
 
 def _elastic(
-    qp: QP, idx: Tensor, tol: float, max_iter: int, rho: Tensor
+    qp: QP, idx: Tensor, tol: float, max_iter: int, rho: Tensor, kernel: str = "auto"
 ) -> tuple[_IPMResult, Tensor]:
     """Interior point on the ℓ1-relaxed problem of a subset (ρ (k, m): one weight per
-    row); returns it and the slacks."""
+    row); returns it and the slacks. On the compiled kernel where it applies (as the
+    QP's own interior point): in torch, the ≈ 60 iterations of small tensor operations
+    on a handful of instances cost ≈ 80 ms per batch and made a rollout under locomotion
+    error (≈ 1 % infeasible instances) spend most of its time here."""
     Q, q, G, h = qp.Q[idx], qp.q[idx], qp.G[idx], qp.h[idx]
     A = None if qp.A is None else qp.A[idx]
     b = None if qp.b is None else qp.b[idx]
@@ -486,7 +489,7 @@ def _elastic(
     Ge = torch.cat([torch.cat([G, -eye], -1), torch.cat([zero, -eye], -1)], 1)
     he = torch.cat([h, torch.zeros_like(h)], -1)
     Ae = None if A is None else torch.cat([A, torch.zeros(B, A.shape[1], m).to(A)], -1)
-    res = interior_point(Qe, qe, Ge, he, Ae, b, tol, max_iter)
+    res = run_interior_point(Qe, qe, Ge, he, Ae, b, tol, max_iter, kernel)
     return res, res.z[:, n:]
 
 
@@ -977,7 +980,7 @@ def _solve_scaled(qp: QP, opt: NativeOptions, rho_rows: Tensor) -> NativeSolutio
             rho_sub = rho_rows[idx]
             # Twice the iterations: n + m variables, 2m rows and ρ ≫ |q| make the
             # relaxed problem slower to converge than the QP (≈ 40 steps were seen).
-            eres, slack = _elastic(qp, idx, tol, 2 * opt.max_iter, rho_sub)
+            eres, slack = _elastic(qp, idx, tol, 2 * opt.max_iter, rho_sub, opt.kernel)
             ez = eres.z[:, :n]
             resid = _mv(G[idx], ez) - h[idx]
             feas_tol = 10 * tol * (1.0 + h[idx].abs().amax(-1, keepdim=True))
