@@ -47,14 +47,13 @@ import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT / "tests"))
-
-from controller_cases import GO1_ROBUST, IDEAL, make_checkpoint, training_path  # noqa: E402
+sys.path.insert(0, str(ROOT))
 
 from blct import scenarios  # noqa: E402
 from blct.controller import CERTIFIED, Controller  # noqa: E402
 from blct.sim import DQCTSim  # noqa: E402
 from blct.train import evaluation_ppo, load_checkpoint, sim_params  # noqa: E402
+from tests.controller_cases import GO1_ROBUST, IDEAL, make_checkpoint, training_path  # noqa: E402
 
 PATHS = ("training-time (torch)", "controller numpy", "controller onnx", "controller torch")
 

@@ -530,6 +530,7 @@ class Controller:
         if fallback not in FALLBACKS:
             raise ValueError(f"unknown fallback {fallback!r}; choose one of {FALLBACKS}")
         check_reach(params)
+        _check_lower_supported(params)
         self.params, self.actor, self.mode = params, actor, mode
         self.backend, self.fallback, self.config = backend, fallback, config or {}
         self.uses_qp = mode != "none"
@@ -770,6 +771,28 @@ def evaluate_controller(run_or_checkpoint: str | Path | Controller, **kwargs: An
     ctl = (run_or_checkpoint if isinstance(run_or_checkpoint, Controller)
            else Controller.load(run_or_checkpoint, **kwargs))
     return EvaluateController(ctl)
+
+
+#: The lower level's options this controller implements (blct.lower_level, robust_lower).
+SUPPORTED_LOWER = ("alpha", "d_safe", "yaw_weight", "walls_per_body", "omega_payload_max",
+                   "predict_lag", "tube")
+
+
+def _check_lower_supported(params: SimParams) -> None:
+    """Refuse a lower-level option this controller does not implement (set away from its
+    default): its commands would silently differ from the training-time path's."""
+    import dataclasses
+
+    from .config import LowerParams
+
+    default = LowerParams()
+    extra = [f.name for f in dataclasses.fields(LowerParams) if f.name not in SUPPORTED_LOWER
+             and getattr(params.lower, f.name) != getattr(default, f.name)]
+    if extra:
+        raise ControllerError(
+            f"sim.lower.{extra[0]}={getattr(params.lower, extra[0])!r} is not implemented by "
+            f"blct.controller (it implements {', '.join(SUPPORTED_LOWER)}); evaluate this "
+            "run with the PPO policy (blct.evaluate.policy_controller)")
 
 
 def _rows(x: Any, tail: tuple[int, ...], name: str) -> np.ndarray:

@@ -9,7 +9,6 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-from controller_cases import GO1_PLAIN, GO1_ROBUST, IDEAL, make_checkpoint, training_path
 
 from bilevel.info import FAILED
 from blct import scenarios
@@ -21,6 +20,7 @@ from blct.controller import (
     ControllerError,
     layout_from_walls,
 )
+from tests.controller_cases import GO1_PLAIN, GO1_ROBUST, IDEAL, make_checkpoint, training_path
 
 TOL = 1e-6
 
@@ -96,9 +96,8 @@ def test_one_team_at_a_time_equals_the_batch(ckpts, rollouts):
 def test_an_episode_through_the_controller_is_the_training_paths(ckpts, backend):
     """One team driven by the controller alone (its own last command) in the simulator
     takes the training-time path's commands step by step."""
-    from controller_cases import sim_at
-
     from blct.train import evaluation_ppo, load_checkpoint, sim_params
+    from tests.controller_cases import sim_at
 
     blob = load_checkpoint(ckpts["go1_robust"])
     cfg = {**blob["config"], "device": "cpu"}
@@ -122,9 +121,8 @@ def test_uncertified_solves_stop_or_take_the_training_solver(ckpts, rollouts):
     """Lag states driving the team sideways faster than the limits can undo make some QPs
     infeasible: the controller stops there (zeros), or with fallback="solver" returns the
     training-time solver's (relaxed) command, so it equals the training path everywhere."""
-    from controller_cases import sim_at
-
     from blct.train import evaluation_ppo, load_checkpoint, sim_params
+    from tests.controller_cases import sim_at
 
     r = rollouts["go1_robust"]
     blob = load_checkpoint(ckpts["go1_robust"])
@@ -211,3 +209,23 @@ def test_bad_inputs_are_named(ckpts, tmp_path):
         Controller.load(ckpts["ideal"], backend="tensorflow")
     with pytest.raises(ControllerError, match="no checkpoints"):
         Controller.load(tmp_path)
+
+
+def test_a_lower_level_option_it_does_not_implement_is_refused(monkeypatch):
+    """A LowerParams field beyond what the controller implements, set away from its
+    default, is refused by name (its commands would silently differ)."""
+    import dataclasses
+
+    from blct import config
+    from blct.controller import _check_lower_supported
+    from blct.train import sim_params
+
+    @dataclasses.dataclass(frozen=True)
+    class Lower(config.LowerParams):
+        future_option: float = 0.0
+
+    params = sim_params({})
+    monkeypatch.setattr(config, "LowerParams", Lower)
+    _check_lower_supported(dataclasses.replace(params, lower=Lower()))  # default: fine
+    with pytest.raises(ControllerError, match="sim.lower.future_option=1.5 is not implemented"):
+        _check_lower_supported(dataclasses.replace(params, lower=Lower(future_option=1.5)))

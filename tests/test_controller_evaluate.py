@@ -7,12 +7,12 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from controller_cases import GO1_ROBUST, make_checkpoint
 
 from blct import compare, scenarios
 from blct.controller import Controller, EvaluateController, evaluate_controller
 from blct.evaluate import evaluate, policy_controller
 from blct.train import evaluation_ppo, load_checkpoint, sim_params
+from tests.controller_cases import GO1_ROBUST, make_checkpoint
 
 
 @pytest.fixture(scope="module")

@@ -10,9 +10,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-from controller_cases import GO1_ROBUST, make_checkpoint, training_path
 
 from blct.controller import CERTIFIED, Controller, export_onnx, onnx_session, read_checkpoint
+from tests.controller_cases import GO1_ROBUST, make_checkpoint, training_path
 
 
 @pytest.fixture(scope="module")
