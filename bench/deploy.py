@@ -14,7 +14,9 @@ observation, the actor's mean, the QP solve, the command. Paths:
 The states are those of a test-set rollout of the training-time path (first
 ``--instances`` instances of the scenario, ``--steps`` steps, commands + 0.3·N(0, 1) so the
 states spread towards the walls); every path decides at every state, the paths
-interleaved per repeat so that load on the machine hits all of them alike. Wall time
+interleaved per repeat so that load on the machine hits all of them alike. Each path also
+runs *with cold caches* (8 MiB written between two decisions, untimed: onboard at 10 Hz
+other work runs between decisions, and a hot loop measures a warm L1/L2). Wall time
 (``perf_counter_ns``) and CPU time of the thread (``thread_time_ns``) per decision;
 percentiles per repeat, then the median over ``--repeats`` repeats.
 
@@ -56,6 +58,7 @@ from blct.train import evaluation_ppo, load_checkpoint, sim_params  # noqa: E402
 from tests.controller_cases import GO1_ROBUST, IDEAL, make_checkpoint, training_path  # noqa: E402
 
 PATHS = ("training-time (torch)", "controller numpy", "controller onnx", "controller torch")
+COLD_BYTES = 8 << 20  # written between two decisions of a "cold caches" row: 8 MiB
 
 
 def world_label(cfg: dict) -> str:
@@ -89,7 +92,8 @@ def deciders(ckpt: Path, layout, params, ppo):
     return out
 
 
-def bench_checkpoint(ckpt: Path, instances: int, steps: int, repeats: int) -> dict:
+def bench_checkpoint(ckpt: Path, instances: int, steps: int, repeats: int,
+                     cold: bool = True) -> dict:
     ckpt = ckpt if ckpt.suffix == ".pt" else _best(ckpt)
     blob = load_checkpoint(ckpt)
     cfg = {**blob["config"], "device": "cpu"}
@@ -112,22 +116,28 @@ def bench_checkpoint(ckpt: Path, instances: int, steps: int, repeats: int) -> di
                     stopped += n == PATHS[1]
                     continue
                 agree[n] = max(agree[n], float(np.abs(z - ref).max()))
-    wall = {n: [] for n in names}
-    cpu = {n: [] for n in names}
+    variants = [(n, False) for n in names] + ([(n, True) for n in names] if cold else [])
+    label = {v: v[0] + (" (cold caches)" if v[1] else "") for v in variants}
+    wall = {label[v]: [] for v in variants}
+    cpu = {label[v]: [] for v in variants}
+    scratch = np.ones(COLD_BYTES // 8)
     for _ in range(repeats):
-        for n in names:
+        for v in variants:
+            n, evict = v
             w, c = [], []
             for k, rows in enumerate(by_map):
                 decide = per_map[k][n]
                 for i in rows:
                     args = (r["state"][i], r["velocity"][i], r["last_cmd"][i])
+                    if evict:  # other work between two decisions: caches hold none of ours
+                        scratch += 1.0
                     t0, c0 = time.perf_counter_ns(), time.thread_time_ns()
                     decide(*args)
                     c1, t1 = time.thread_time_ns(), time.perf_counter_ns()
                     w.append(t1 - t0)
                     c.append(c1 - c0)
-            wall[n].append(np.array(w) / 1e3)
-            cpu[n].append(np.array(c) / 1e3)
+            wall[label[v]].append(np.array(w) / 1e3)
+            cpu[label[v]].append(np.array(c) / 1e3)
 
     def stats(runs):
         per = [{"p50": float(np.percentile(x, 50)), "p99": float(np.percentile(x, 99)),
@@ -138,7 +148,7 @@ def bench_checkpoint(ckpt: Path, instances: int, steps: int, repeats: int) -> di
     return {"checkpoint": str(ckpt), "world": world_label(cfg), "decisions": int(len(r["state"])),
             "hidden": list(cfg["train"]["hidden"]), "stopped": int(stopped),
             "max_abs_diff_vs_training": agree,
-            "paths": {n: {"wall_us": stats(wall[n]), "cpu_us": stats(cpu[n])} for n in names}}
+            "paths": {n: {"wall_us": stats(wall[n]), "cpu_us": stats(cpu[n])} for n in wall}}
 
 
 def _best(folder: Path) -> Path:
@@ -163,7 +173,7 @@ def markdown(results: list[dict], meta: dict) -> str:
                   "max \\|Δ command\\| vs training path |", "|---|---|---|---|---|---|---|---|"]
         for n, p in res["paths"].items():
             w, c = p["wall_us"], p["cpu_us"]
-            diff = res["max_abs_diff_vs_training"][n]
+            diff = res["max_abs_diff_vs_training"][n.replace(" (cold caches)", "")]
             lines.append(f"| {n} | {w['p50']:.1f} | {w['p99']:.1f} | {w['max']:.0f} | "
                          f"{c['p50']:.1f} | {c['p99']:.1f} | {c['max']:.0f} | {diff:.1e} |")
         lines.append("")
@@ -177,6 +187,8 @@ def main() -> None:
     ap.add_argument("--instances", type=int, default=10)
     ap.add_argument("--steps", type=int, default=60)
     ap.add_argument("--repeats", type=int, default=5)
+    ap.add_argument("--no-cold", action="store_true",
+                    help="skip the cold-cache rows (8 MiB written between two decisions)")
     ap.add_argument("--out", type=Path, default=ROOT / "results" / "deploy")
     ap.add_argument("--name", default="bench", help="file stem of the .md / .json written")
     args = ap.parse_args()
@@ -190,16 +202,17 @@ def main() -> None:
                                  hidden=(128, 128))]
     results = []
     for c in ckpts:
-        res = bench_checkpoint(c, args.instances, args.steps, args.repeats)
+        res = bench_checkpoint(c, args.instances, args.steps, args.repeats, not args.no_cold)
         if tmp is not None:
             res["checkpoint"] = f"stand-in ({c.name}: untrained, output scaled)"
         results.append(res)
         for n, p in res["paths"].items():
-            print(f"{res['world']:40s} {n:22s} wall p50 {p['wall_us']['p50']:7.1f} "
+            print(f"{res['world']:32s} {n:36s} wall p50 {p['wall_us']['p50']:7.1f} "
                   f"p99 {p['wall_us']['p99']:7.1f} max {p['wall_us']['max']:8.0f} | cpu p50 "
                   f"{p['cpu_us']['p50']:7.1f} p99 {p['cpu_us']['p99']:7.1f} µs")
     meta = {"cpu": _cpu(), "python": platform.python_version(), "torch": torch.__version__,
-            "repeats": args.repeats, "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
+            "repeats": args.repeats, "cold_bytes": COLD_BYTES,
+            "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
             "command": "python bench/deploy.py " + " ".join(sys.argv[1:])}
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / f"{args.name}.md").write_text(markdown(results, meta))
