@@ -55,10 +55,15 @@ class LowerParams:
     # noise tube k ≥ 0: keep d_safe + k·Δt·σ_v from walls, σ_v the world preset's
     # unpredictable velocity error (noise, sway, bias/drift share; blct.robust_lower)
     tube: float = 1.0
+    # cap each barrier row's approach speed at √(2·a·gap), a the world preset's linear
+    # acceleration limit (its gentlest draw): a robot can stop before the margin
+    brake: bool = False
 
     def __post_init__(self) -> None:
         _positive(self, "alpha", "d_safe", "yaw_weight", "omega_payload_max")
         _non_negative(self, "tube")
+        if not isinstance(self.brake, bool):
+            raise ValueError(f"LowerParams.brake must be true or false, got {self.brake!r}")
         if not isinstance(self.predict_lag, bool):
             raise ValueError(
                 f"LowerParams.predict_lag must be true or false, got {self.predict_lag!r}")

@@ -70,7 +70,8 @@ N_VELOCITY_ROWS = 14
 def active(params: SimParams) -> bool:
     """Whether :func:`adjust_context` changes anything for these parameters."""
     low = params.lower
-    return bool((low.predict_lag and _has_lag(params)) or tube_margin(params) > 0)
+    return bool((low.predict_lag and _has_lag(params)) or tube_margin(params) > 0
+                or braking_deceleration(params) > 0)
 
 
 def _has_lag(params: SimParams) -> bool:
@@ -100,6 +101,16 @@ def tube_margin(params: SimParams) -> float:
              + g_max * (max(loco.bias[:2]) + max(loco.drift[:2])))
     sigma = (1.0 + loco.randomize) * sigma + params.tracking_noise
     return k * params.dt * sigma
+
+
+def braking_deceleration(params: SimParams) -> float:
+    """The deceleration (m/s²) the braking cap of ``lower.brake`` assumes: the world
+    preset's linear acceleration limit at its gentlest randomised draw, ``a·(1 − r)``;
+    0 (no cap) when the option is off or the preset has no limit."""
+    loco = params.locomotion
+    if not params.lower.brake or loco.accel_max[0] <= 0:
+        return 0.0
+    return loco.accel_max[0] * (1.0 - loco.randomize)
 
 
 def lag_map(state: Tensor, u: Tensor, params: SimParams) -> tuple[Tensor, Tensor]:
@@ -139,13 +150,23 @@ def adjust_context(context: Mapping[str, Tensor], state: Tensor, u: Tensor,
     G, h = context["G"], context["h"]
     Gb, hb = G[:, N_VELOCITY_ROWS:], h[:, N_VELOCITY_ROWS:]
     binding = (Gb != 0).any(-1)
+    margin = tube_margin(params)
+    tube_rhs = params.lower.alpha * margin / params.dt
+    a_brake = braking_deceleration(params)
+    if a_brake > 0:
+        # a row's h is the approach speed it allows, α·(d − d_safe − margin)/Δt after the
+        # tube; past the distance a robot needs to stop from that speed, cap it at
+        # √(2·a·(d − d_safe − margin)) (the tube is subtracted again below)
+        speed = hb - tube_rhs
+        gap = speed * (params.dt / params.lower.alpha)
+        cap = torch.sqrt(2.0 * a_brake * gap.clamp_min(0))
+        hb = torch.where(gap > 0, torch.minimum(speed, cap), speed) + tube_rhs
     if params.lower.predict_lag and _has_lag(params):
         M, m = lag_map(state.to(G.dtype), u, params)
         hb = hb - torch.einsum("nrc,nc->nr", Gb, m)
         Gb = torch.einsum("nrc,ncj->nrj", Gb, M)
-    margin = tube_margin(params)
     if margin > 0:
-        hb = hb - params.lower.alpha * margin / params.dt
+        hb = hb - tube_rhs
     hb = torch.where(binding, hb, h[:, N_VELOCITY_ROWS:])
     out = dict(context)
     out["G"] = torch.cat([G[:, :N_VELOCITY_ROWS], Gb], 1)

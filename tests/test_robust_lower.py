@@ -187,3 +187,34 @@ def test_simulator_context_carries_the_adjustment():
         want = adjust_context(plain, sim._wrapped(), sim.robot_velocity(), p)
         torch.testing.assert_close(ctx["G"], want["G"])
         torch.testing.assert_close(ctx["h"], want["h"])
+
+
+def test_brake_caps_approach_speed_at_the_braking_distance():
+    """lower.brake: a row's allowed approach speed h = α·gap/Δt (after the tube) becomes
+    min(h, √(2·a·gap)), a the preset's accel. limit at its gentlest draw; rows inside the
+    tube (gap ≤ 0) and rows that do not bind are untouched; off, nothing changes."""
+    loco = dataclasses.replace(preset("go1"), noise=(0.0, 0.0, 0.0))
+    st, walls, mask = _poses()
+    off = _params(loco, tube=1.0)
+    on = _params(loco, tube=1.0, brake=True)
+    a = loco.accel_max[0] * (1 - loco.randomize)
+    from blct.robust_lower import braking_deceleration
+
+    assert braking_deceleration(on) == pytest.approx(a) and braking_deceleration(off) == 0
+    ctx = constraint_rows(st, walls, mask, off)
+    u = torch.zeros(st.shape[0], 2, 3, dtype=torch.float64)
+    h_off, h_on = (adjust_context(ctx, st, u, p)["h"][:, 14:] for p in (off, on))
+    binding = (ctx["G"][:, 14:] != 0).any(-1)
+    gap = h_off * on.dt / on.lower.alpha  # h_off is α·gap/Δt, the tube already applied
+    expect = torch.where(gap > 0, torch.minimum(h_off, torch.sqrt(2 * a * gap.clamp_min(0))),
+                         h_off)
+    torch.testing.assert_close(h_on[binding], expect[binding])
+    assert bool((h_on[~binding] == h_off[~binding]).all())
+    capped = binding & (h_on < h_off - 1e-9)
+    assert int(capped.sum()) > 0 and bool((gap[capped] > 2 * a * on.dt ** 2
+                                           / on.lower.alpha ** 2 - 1e-12).all())
+    # without an acceleration limit in the world there is nothing to cap
+    free = _params(dataclasses.replace(loco, accel_max=(0.0, 0.0)), tube=1.0, brake=True)
+    assert braking_deceleration(free) == 0.0
+    with pytest.raises(ValueError, match="brake"):
+        LowerParams(brake=1)
