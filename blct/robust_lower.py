@@ -48,9 +48,10 @@ tube 1                 95 / 0 %        97.0 / 3.0 %    71.0 / 22.0 %   31.7 / 68
 predict_lag + tube 1   100 / 0 %       99.3 / 0.7 %    84.0 / 11.0 %   67.0 / 27.3 %
 =====================  ==============  ==============  ==============  ==============
 
-The cost: with ``predict_lag`` about 3 % of the QPs are infeasible (relaxed), and the
-native layer's relaxed path makes a batch solve far slower (goal-seeking rollout, 32
-instances: 5 ms → 170 ms per solve), training throughput about halves.
+Both are on by default since 2026-12-20 (with training under go1 on a pool with 30 %
+hard-regime maps: standard/go1 100 % on left / right / forward, hard/go1 98 / 93.7 /
+85.7 %; README "Robustness"). About 1 % of a trained policy's QPs under go1 are infeasible
+(relaxed); the layer's elastic fallback runs on the compiled interior point.
 """
 
 from __future__ import annotations
