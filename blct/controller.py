@@ -652,8 +652,17 @@ class Controller:
         last = self._last if last_cmd is None else np.asarray(last_cmd, np.float64
                                                                ).reshape(1, 5)
         z = self._decide(st, last, vel, self._index1)
-        self._last = z.copy()
+        self._last = z.copy() if self.uses_qp else self._saturated(st, z)
         return z[0]
+
+    def _saturated(self, st: np.ndarray, z: np.ndarray) -> np.ndarray:
+        """``z`` scaled into the robots' limits, as the simulator executes (and observes)
+        an unprojected command (:func:`blct.kinematics.saturate`)."""
+        from .kinematics import saturate
+
+        p = self.params
+        return saturate(torch.from_numpy(st).float(), torch.from_numpy(z).float(), p.team,
+                        p.lower.omega_payload_max).double().numpy()
 
     def batch(self, state: Any, velocity: Any = None, last_cmd: Any = None,
               index: Any = None) -> np.ndarray:

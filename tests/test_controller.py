@@ -92,29 +92,38 @@ def test_one_team_at_a_time_equals_the_batch(ckpts, rollouts):
             assert np.abs(z - r["command"][i]).max() <= TOL
 
 
-@pytest.mark.parametrize("backend", ["numpy", "torch"])
-def test_an_episode_through_the_controller_is_the_training_paths(ckpts, backend):
+@pytest.mark.parametrize(("world", "backend"),
+                         [("go1_robust", "numpy"), ("go1_robust", "torch"), ("rl", "numpy")])
+def test_an_episode_through_the_controller_is_the_training_paths(ckpts, world, backend):
     """One team driven by the controller alone (its own last command) in the simulator
-    takes the training-time path's commands step by step."""
+    takes the training-time path's commands step by step, and the last command it keeps is
+    the simulator's (the executed one, saturated to the limits without a lower level)."""
     from blct.train import evaluation_ppo, load_checkpoint, sim_params
     from tests.controller_cases import sim_at
 
-    blob = load_checkpoint(ckpts["go1_robust"])
+    blob = load_checkpoint(ckpts[world])
     cfg = {**blob["config"], "device": "cpu"}
     ppo, params = evaluation_ppo(cfg, blob), sim_params(cfg)
     lay = scenarios.test_set("left")[3]
     sim = sim_at(params, [lay])
-    ctl = Controller.load(ckpts["go1_robust"], backend=backend, map=lay)
+    ctl = Controller.load(ckpts[world], backend=backend, map=lay)
     obs, ctx = sim.reset(seed=5)
+    compared = 0
     for _ in range(30):
         z = ctl(sim.state[0].double().numpy(), sim.robot_velocity()[0].double().numpy())
         a = ppo.predict(obs, ctx)
-        if ctl.status[0] == CERTIFIED:
+        certified = ctl.status[0] == CERTIFIED
+        if certified:
             assert np.abs(z - a[0].double().numpy()).max() <= TOL
         obs, _, term, trunc, ctx, _ = sim.step(a)
         if bool(term | trunc):
             break
-        ctl._last = sim.last_cmd.double().numpy()  # the executed (saturated) command
+        if certified:
+            assert np.abs(ctl._last[0] - sim.last_cmd[0].double().numpy()).max() <= TOL
+            compared += 1
+        else:  # stopped where the training path relaxed: go on from the simulator's
+            ctl._last = sim.last_cmd.double().numpy()
+    assert compared >= 5
 
 
 def test_uncertified_solves_stop_or_take_the_training_solver(ckpts, rollouts):
