@@ -630,11 +630,15 @@ class Controller:
         self.set_maps([layout])
 
     def set_maps(self, layouts: Sequence[Any]) -> None:
-        """The maps of :meth:`batch` (team ``b`` in map ``index[b]``)."""
+        """The maps of :meth:`batch` (team ``b`` in map ``index[b]``). Makes one decision
+        at the first map's start (discarded), so the first real one finds its compiled code
+        loaded (or compiled: ≈ 30 s without numba's cache) and its buffers allocated."""
         if len(layouts) == 0:
             raise ControllerError("set_maps needs at least one map")
         self.maps = map_arrays(layouts, self.params)
         self._buffers.clear()
+        start = np.asarray(getattr(layouts[0], "start", np.zeros(5)), np.float64).reshape(1, 5)
+        self._decide(start, np.zeros((1, 5)), np.zeros((1, 2, 3)), self._index1)
         self.reset()
 
     def reset(self) -> None:

@@ -238,3 +238,12 @@ def test_a_lower_level_option_it_does_not_implement_is_refused(monkeypatch):
     _check_lower_supported(dataclasses.replace(params, lower=Lower()))  # default: fine
     with pytest.raises(ControllerError, match="sim.lower.future_option=1.5 is not implemented"):
         _check_lower_supported(dataclasses.replace(params, lower=Lower(future_option=1.5)))
+
+
+def test_an_nls_run_is_refused_by_name(ckpts, tmp_path):
+    """The NLS lower level (theseus) has no compiled controller: a clear error."""
+    blob = torch.load(ckpts["ideal"], weights_only=True)
+    blob["config"]["lower"] = {**blob["config"]["lower"], "name": "nls"}
+    torch.save(blob, tmp_path / "nls.pt")
+    with pytest.raises(ControllerError, match="NLS lower level"):
+        Controller.load(tmp_path / "nls.pt")
