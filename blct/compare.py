@@ -647,10 +647,18 @@ def run_comparison(
     train_missing: bool = True,
     solvability: Mapping[str, Any] | None = None,
     alone: bool = True,
+    worlds: Sequence[str] = (),
+    splits: Sequence[str] = ("standard", "hard"),
+    noise_seeds: Sequence[int] = (0, 1, 2),
     log: Callable[[str], None] = _print,
 ) -> dict[str, Any]:
     """Evaluate ``methods`` on ``scenario_names`` and write tables, figure, GIFs and
     ``summary.json`` into ``out`` (see the module docstring); returns the summary.
+
+    ``worlds`` (locomotion presets, e.g. ``("go1", "go1_rough")``) adds Table I's
+    success / collision / timeout rates in each of them on each of ``splits``, every
+    method run through the same locomotion model over ``noise_seeds``
+    (:func:`blct.robustness.sweep`), into ``table1_worlds.md`` and ``summary["worlds"]``.
 
     Args:
         checkpoints: ``[method][scenario] → path`` overriding :data:`DEFAULT_CHECKPOINTS`.
@@ -665,6 +673,14 @@ def run_comparison(
             raise ValueError(f"unknown method {m!r}; choose from {METHODS}")
     for s in scenario_names:
         scenarios.make_generator(s)  # validates the name
+    from .locomotion import PRESETS
+
+    for w in worlds:
+        if w not in PRESETS:
+            raise ValueError(f"unknown world {w!r}; presets: {', '.join(sorted(PRESETS))}")
+    for sp in splits:
+        if sp not in scenarios.SPLITS:
+            raise ValueError(f"unknown split {sp!r}; splits: {', '.join(scenarios.SPLITS)}")
     if instances is not None:
         n = min(len(scenarios.test_set(s)) for s in scenario_names)
         if isinstance(instances, bool) or not isinstance(instances, int) or not (
@@ -784,9 +800,35 @@ def run_comparison(
                                    if s in batch1[m] else {})}}
                         for s in results[m]} for m in methods},
     }
+    if worlds:
+        summary["worlds"] = _world_tables(scen, methods, extra, out, worlds, splits,
+                                          noise_seeds, instances, log)
     summary = _clean(summary)
     (out / "summary.json").write_text(json.dumps(summary, indent=1))
     return summary
+
+
+def _world_tables(scen: Sequence[str], methods: Sequence[str], extra: Mapping[str, Any],
+                  out: Path, worlds: Sequence[str], splits: Sequence[str],
+                  seeds: Sequence[int], instances: int | None,
+                  log: Callable[[str], None]) -> dict[str, Any]:
+    """Table I's rates under locomotion presets (``table1_worlds.md``); the sweep's
+    reports without their per-instance lists."""
+    from .robustness import sweep
+    from .robustness_tables import preset_table, strip_per_instance, subset_table
+
+    ckpts = {m: {s: extra[m][s]["checkpoint"] for s in scen}
+             for m in methods if m in ("rl", "blct")}
+    res = sweep(scen, methods, ckpts, taus=(), sigmas=(), grids=(), presets=worlds,
+                seeds=seeds, splits=splits, instances=instances, log=log)
+    text = ("# Table I under locomotion error\n\nSuccess / collision / timeout (%) of every "
+            f"method on each test split, every method through the same locomotion model, "
+            f"mean over noise seeds {list(seeds)} (blct.robustness).\n\n"
+            + preset_table(res, worlds))
+    for w in worlds:
+        text += f"\n## Success per subset under {w} (%)\n\n" + subset_table(res, w)
+    (out / "table1_worlds.md").write_text(text)
+    return strip_per_instance(res)
 
 
 def _planning_alone(result: EvalResult, alone: np.ndarray | None) -> EvalResult:

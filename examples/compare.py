@@ -7,7 +7,9 @@
     python examples/compare.py --verify-solvability             # rewrite blct/data/solvability.json
 
 Writes ``table1.{md,csv,tex}``, ``fig3_boxplots.png``, ``gifs/`` and ``summary.json`` into
-``--out``. A learned checkpoint that does not exist is trained first through
+``--out``, and ``table1_worlds.md``: the rates of every method under each ``--worlds``
+preset (default go1, go1_rough) on each ``--splits`` split (default standard, hard).
+A learned checkpoint that does not exist is trained first through
 :func:`blct.job.run_job` (``--no-train`` makes that an error). Relative paths are
 taken from the working directory. Everything reusable is in
 :mod:`blct.compare`.
@@ -49,6 +51,12 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--no-gifs", action="store_true")
     ap.add_argument("--no-alone", action="store_true",
                     help="skip timing every instance on its own (batch of one)")
+    ap.add_argument("--worlds", nargs="*", default=["go1", "go1_rough"],
+                    help="locomotion presets Table I is also run under, on --splits "
+                    "(table1_worlds.md; none: the ideal world only)")
+    ap.add_argument("--splits", nargs="+", default=["standard", "hard"],
+                    choices=scenarios.SPLITS)
+    ap.add_argument("--noise-seeds", nargs="+", type=int, default=[0, 1, 2])
     ap.add_argument("--no-train", action="store_true",
                     help="fail instead of training a missing checkpoint")
     ap.add_argument("--solvability", default=None,
@@ -76,7 +84,8 @@ def main(argv: list[str] | None = None) -> int:
     summary = compare.run_comparison(
         args.scenarios, args.methods, compare.parse_checkpoint_items(args.checkpoints), args.out,
         instances=args.instances, gifs=not args.no_gifs, train_missing=not args.no_train,
-        solvability=tags, alone=not args.no_alone,
+        solvability=tags, alone=not args.no_alone, worlds=args.worlds, splits=args.splits,
+        noise_seeds=args.noise_seeds,
     )
     print()
     print((Path(args.out) / "table1.md").read_text())
