@@ -16,7 +16,10 @@ The states are those of a test-set rollout of the training-time path (first
 states spread towards the walls); every path decides at every state, the paths
 interleaved per repeat so that load on the machine hits all of them alike. Each path also
 runs *with cold caches* (8 MiB written between two decisions, untimed: onboard at 10 Hz
-other work runs between decisions, and a hot loop measures a warm L1/L2). Wall time
+other work runs between decisions, and a hot loop measures a warm L1/L2), and *paced*:
+``--paced-decisions`` decisions on a ``--paced`` Hz clock (10 Hz, the paper's rate), the
+process asleep in between, as onboard (one run; on a shared machine the other processes
+take the core meanwhile). Wall time
 (``perf_counter_ns``) and CPU time of the thread (``thread_time_ns``) per decision;
 percentiles per repeat, then the median over ``--repeats`` repeats.
 
@@ -93,7 +96,7 @@ def deciders(ckpt: Path, layout, params, ppo):
 
 
 def bench_checkpoint(ckpt: Path, instances: int, steps: int, repeats: int,
-                     cold: bool = True) -> dict:
+                     cold: bool = True, paced_hz: float = 10.0, paced_n: int = 100) -> dict:
     ckpt = ckpt if ckpt.suffix == ".pt" else _best(ckpt)
     blob = load_checkpoint(ckpt)
     cfg = {**blob["config"], "device": "cpu"}
@@ -139,6 +142,25 @@ def bench_checkpoint(ckpt: Path, instances: int, steps: int, repeats: int,
             wall[label[v]].append(np.array(w) / 1e3)
             cpu[label[v]].append(np.array(c) / 1e3)
 
+    if paced_hz > 0:  # decisions on a clock, the process asleep in between (onboard)
+        picks = np.linspace(0, len(r["state"]) - 1, paced_n).astype(int)
+        period = 1.0 / paced_hz
+        for n in names:
+            w, c = [], []
+            tick = time.perf_counter()
+            for i in picks:
+                k = int(r["index"][i])
+                args = (r["state"][i], r["velocity"][i], r["last_cmd"][i])
+                tick += period
+                time.sleep(max(0.0, tick - time.perf_counter()))
+                t0, c0 = time.perf_counter_ns(), time.thread_time_ns()
+                per_map[k][n](*args)
+                c1, t1 = time.thread_time_ns(), time.perf_counter_ns()
+                w.append(t1 - t0)
+                c.append(c1 - c0)
+            key = f"{n} (paced {paced_hz:g} Hz)"
+            wall[key], cpu[key] = [np.array(w) / 1e3], [np.array(c) / 1e3]
+
     def stats(runs):
         per = [{"p50": float(np.percentile(x, 50)), "p99": float(np.percentile(x, 99)),
                 "max": float(x.max()), "mean": float(x.mean())} for x in runs]
@@ -173,7 +195,8 @@ def markdown(results: list[dict], meta: dict) -> str:
                   "max \\|Δ command\\| vs training path |", "|---|---|---|---|---|---|---|---|"]
         for n, p in res["paths"].items():
             w, c = p["wall_us"], p["cpu_us"]
-            diff = res["max_abs_diff_vs_training"][n.replace(" (cold caches)", "")]
+            base = n[:n.rindex(" (")] if n.endswith((" (cold caches)", " Hz)")) else n
+            diff = res["max_abs_diff_vs_training"][base]
             lines.append(f"| {n} | {w['p50']:.1f} | {w['p99']:.1f} | {w['max']:.0f} | "
                          f"{c['p50']:.1f} | {c['p99']:.1f} | {c['max']:.0f} | {diff:.1e} |")
         lines.append("")
@@ -187,6 +210,10 @@ def main() -> None:
     ap.add_argument("--instances", type=int, default=10)
     ap.add_argument("--steps", type=int, default=60)
     ap.add_argument("--repeats", type=int, default=5)
+    ap.add_argument("--paced", type=float, default=10.0,
+                    help="rate (Hz) of the paced rows, the process asleep between decisions "
+                         "(0: none)")
+    ap.add_argument("--paced-decisions", type=int, default=100)
     ap.add_argument("--no-cold", action="store_true",
                     help="skip the cold-cache rows (8 MiB written between two decisions)")
     ap.add_argument("--out", type=Path, default=ROOT / "results" / "deploy")
@@ -202,7 +229,8 @@ def main() -> None:
                                  hidden=(128, 128))]
     results = []
     for c in ckpts:
-        res = bench_checkpoint(c, args.instances, args.steps, args.repeats, not args.no_cold)
+        res = bench_checkpoint(c, args.instances, args.steps, args.repeats, not args.no_cold,
+                               args.paced, args.paced_decisions)
         if tmp is not None:
             res["checkpoint"] = f"stand-in ({c.name}: untrained, output scaled)"
         results.append(res)
