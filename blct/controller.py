@@ -637,9 +637,21 @@ class Controller:
             raise ControllerError("set_maps needs at least one map")
         self.maps = map_arrays(layouts, self.params)
         self._buffers.clear()
-        start = np.asarray(getattr(layouts[0], "start", np.zeros(5)), np.float64).reshape(1, 5)
-        self._decide(start, np.zeros((1, 5)), np.zeros((1, 2, 3)), self._index1)
+        self._warm_state = np.asarray(getattr(layouts[0], "start", np.zeros(5)),
+                                      np.float64).reshape(1, 5)
+        self.prewarm()
         self.reset()
+
+    def prewarm(self) -> None:
+        """One throw-away decision (at the first map's start; the last command and status
+        are left as they were, the diagnostic buffers ``last_obs`` are not): called shortly
+        before a real one (e.g. 2 ms before a 10 Hz tick) it brings the code and data back
+        into the caches that other processes emptied meanwhile (bench/deploy.py measured
+        ≈ 180 µs → ≈ 46 µs CPU on a shared 2-core machine)."""
+        status, obs, y = self.status, getattr(self, "last_obs", None), getattr(
+            self, "last_desired", None)
+        self._decide(self._warm_state, np.zeros((1, 5)), np.zeros((1, 2, 3)), self._index1)
+        self.status, self.last_obs, self.last_desired = status, obs, y
 
     def reset(self) -> None:
         """Start of an episode: the last command is zero."""

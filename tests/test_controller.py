@@ -180,6 +180,18 @@ def test_the_last_command_is_kept_and_reset(ckpts):
     np.testing.assert_array_equal(ctl(lay.start, last_cmd=first), second)
 
 
+def test_prewarm_changes_nothing(ckpts):
+    lay = scenarios.test_set("left")[1]
+    ctl = Controller.load(ckpts["ideal"], map=lay)
+    first = ctl(lay.start + 0.01)
+    status, last = ctl.status.copy(), ctl._last.copy()
+    ctl.prewarm()
+    np.testing.assert_array_equal(ctl.status, status)
+    np.testing.assert_array_equal(ctl._last, last)
+    ctl.reset()
+    np.testing.assert_array_equal(ctl(lay.start + 0.01), first)
+
+
 def test_a_run_folder_loads_its_best_checkpoint(ckpts):
     folder = ckpts["ideal"].parent.parent
     lay = scenarios.test_set("left")[0]
