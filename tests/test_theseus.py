@@ -144,12 +144,14 @@ def test_nonlinear_residual_and_constraint():
     z, info = NLSLayer("gauss_newton", "detached", rho=1e2, rho_init=1.0,
                        multiplier_updates=4, tol=1e-5)(prob)
     expected = y / y.norm(dim=-1, keepdim=True).clamp_min(1.0)
-    assert (z - expected).abs().max() < 1e-6 and bool((info.status == SOLVED).all())
+    # to the tolerance asked for: the linear convergence stops 0.7–1.7e-6 from the
+    # projection (measured with 4–6 multiplier updates), a wrong one is off by ≫ 1e-5
+    assert (z - expected).abs().max() < 1e-5 and bool((info.status == SOLVED).all())
     # the same objective as a nonlinear residual
     z2, _ = NLSLayer("gauss_newton", "detached", rho=1e2, rho_init=1.0, multiplier_updates=4)(
         NLSProblem(residual=lambda z, p: z - p["y"], params={"y": y}, n=2,
                    constraint=prob.constraint))
-    assert (z2 - expected).abs().max() < 1e-6
+    assert (z2 - expected).abs().max() < 1e-5  # the same point as above
 
 
 # ============================================================== modes and errors
