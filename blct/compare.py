@@ -814,11 +814,11 @@ def _world_tables(scen: Sequence[str], methods: Sequence[str], extra: Mapping[st
                   log: Callable[[str], None]) -> dict[str, Any]:
     """Table I's rates under locomotion presets (``table1_worlds.md``); the sweep's
     reports without their per-instance lists."""
+    from .methods import LEARNED
     from .robustness import sweep
     from .robustness_tables import preset_table, strip_per_instance, subset_table
 
-    ckpts = {m: {s: extra[m][s]["checkpoint"] for s in scen}
-             for m in methods if m in ("rl", "blct")}
+    ckpts = {m: {s: extra[m][s]["checkpoint"] for s in scen} for m in methods if m in LEARNED}
     res = sweep(scen, methods, ckpts, taus=(), sigmas=(), grids=(), presets=worlds,
                 seeds=seeds, splits=splits, instances=instances, log=log)
     text = ("# Table I under locomotion error\n\nSuccess / collision / timeout (%) of every "

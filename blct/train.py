@@ -124,10 +124,7 @@ def ppo_config(cfg: dict[str, Any]) -> PPOConfig:
 
 def make_training_sim(cfg: dict[str, Any]) -> DQCTSim:
     scen = cfg["scenario"]
-    pool = scenarios.stack(
-        scenarios.training_pool(scen["name"], int(scen["pool_size"]), seed=int(cfg["seed"]),
-                                hard_fraction=float(scen.get("hard_fraction", 0.0)))
-    )
+    pool = scenarios.stack(training_pool(cfg, int(scen["pool_size"]), int(cfg["seed"])))
     return DQCTSim(pool, int(cfg["train"]["num_envs"]), sim_params(cfg), seed=int(cfg["seed"]),
                    device=cfg.get("device", "cpu"), context=lower_context(cfg["lower"]))
 
@@ -301,12 +298,18 @@ def write_metrics(path: Path, history: list[dict[str, float]]) -> None:
     tmp.replace(path)
 
 
+def training_pool(cfg: dict[str, Any], size: int, seed: int) -> list[scenarios.Layout]:
+    """``size`` maps of the run's scenario from training stream ``seed``, with the run's
+    share of hard-regime instances (``scenario.hard_fraction``)."""
+    scen = cfg["scenario"]
+    return scenarios.training_pool(scen["name"], size, seed=seed,
+                                   hard_fraction=float(scen.get("hard_fraction", 0.0)))
+
+
 def validation_set(cfg: dict[str, Any]) -> list[scenarios.Layout]:
     """Held-out maps for checkpoint selection: a training stream no pool ever uses, with
     the training pool's share of hard-regime instances."""
-    n, scen = int(cfg["train"]["val_instances"]), cfg["scenario"]
-    return scenarios.training_pool(scen["name"], n, seed=VALIDATION_SEED,
-                                   hard_fraction=float(scen.get("hard_fraction", 0.0)))
+    return training_pool(cfg, int(cfg["train"]["val_instances"]), VALIDATION_SEED)
 
 
 def _tensorboard(run_dir: Path, purge_step: int | None = None):
