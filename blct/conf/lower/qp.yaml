@@ -3,4 +3,5 @@
 name: qp
 gradient: detached   # detached (the paper's BLCT) | straight_through | implicit
 backend: native      # native | cvxpylayers (reference, slow)
-projection_coef: 0.0 # weight of the projection-residual penalty ||z*(mu) - mu||^2
+projection_coef: 0.1 # weight of the projection-residual penalty ||z*(mu) - mu||^2 (pulls the
+                     # policy's command into the feasible set; 0 until 2026-12-22, docs/robustness.md)

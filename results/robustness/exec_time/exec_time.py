@@ -4,13 +4,15 @@ Part 1, eval only (the default checkpoints ``runs/readme/<s>-detached|none``, st
 split, noise seeds 0, 1, 2; the ideal world once): each part of the go1 preset alone and
 together, and the go1 world with each of the lower level's robust options switched off —
 or, for ``lag_objective``, on. Part 2: forward trained five times with
-``sim.lower.lag_objective=true`` against the gradient-mode ablation's five ``detached``
-runs (the default config), read from their run folders' ``eval.json``.
+``sim.lower.lag_objective=true`` (at ``lower.projection_coef=0``, the default when they were
+made) against the 800k gradient-mode ablation's five ``detached`` runs at that default
+(``multirun/abl800``) and at today's (``projection_coef`` 0.1 since 2026-12-22,
+``multirun/abl800pc``), read from their run folders' ``eval.json``.
 
     nice .venv/bin/python results/robustness/exec_time/exec_time.py
     # part 2's runs (≈ 2 min each):
     python examples/dqct.py +scenario=forward seed=<k> sim.lower.lag_objective=true \\
-        eval.gif=false hydra.run.dir=multirun/lag_objective/forward-seed<k>
+        lower.projection_coef=0 eval.gif=false hydra.run.dir=multirun/lag_objective/forward-seed<k>
 
 Writes ``exec_time.json`` and ``exec_time.md`` here.
 """
@@ -43,7 +45,8 @@ WORLDS = {
 OPTIONS = {"go1, tube 0": {"tube": 0.0}, "go1, lag_rate off": {"lag_rate": False},
            "go1, predict_lag off": {"predict_lag": False},
            "go1, lag_objective on": {"lag_objective": True}}
-ABLATION = "multirun/abl800/forward-qp-detached-seed{k}"
+ABLATION_C0 = "multirun/abl800/forward-qp-detached-seed{k}"
+ABLATION = "multirun/abl800pc/forward-qp-detached-seed{k}"
 LAG_OBJECTIVE = "multirun/lag_objective/forward-seed{k}"
 
 
@@ -73,8 +76,9 @@ def part1(scenarios_: list[str]) -> dict:
 
 def part2() -> dict:
     out: dict = {}
-    for label, pattern in (("default (ablation, detached)", ABLATION),
-                           ("lag_objective", LAG_OBJECTIVE)):
+    for label, pattern in (("default (ablation, detached; projection_coef 0.1)", ABLATION),
+                           ("projection_coef 0 (default until 2026-12-22)", ABLATION_C0),
+                           ("lag_objective (projection_coef 0)", LAG_OBJECTIVE)):
         seeds = []
         for k in range(5):
             path = Path(pattern.format(k=k)) / "eval.json"
