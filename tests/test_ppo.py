@@ -298,6 +298,31 @@ def test_iterate_in_every_gradient_mode(mode: str):
         assert stats["loss/projection"] >= 0.0
 
 
+def test_projection_penalty_pulls_the_detached_command_into_the_feasible_set():
+    """The penalty DQCT's default training sets (``lower.projection_coef``): in detached
+    mode z*(μ) is held fixed, so the term moves μ towards it. From the same start (μ ≈ 0,
+    inside the box), six iterations without it let μ leave the feasible set (PointEnv's
+    targets lie beyond the speed box: residual ‖z*(μ) − μ‖² 0.09–0.16 over seeds 0–2); with
+    c = 10 it stays at 0.01–0.02."""
+
+    def residual(ppo: PPO) -> float:
+        obs, ctx = PointEnv(64, seed=7).reset(seed=7)
+        with torch.no_grad():
+            _, mu, _ = ppo.policy.mean(ppo.normalize_obs(obs), ctx)
+            z, _ = ppo.policy.project(mu, ctx)
+        return float(((z - mu) ** 2).sum(-1).mean())
+
+    runs = {}
+    for coef in (0.0, 10.0):
+        ppo = make_ppo("detached", num_envs=16, projection_coef=coef)
+        start = residual(ppo)
+        for _ in range(6):
+            ppo.iterate()
+        runs[coef] = (start, residual(ppo))
+    assert runs[0.0][0] == pytest.approx(runs[10.0][0])  # the same initial policy
+    assert runs[10.0][1] < 0.5 * runs[0.0][1], runs
+
+
 def test_implicit_gradient_reaches_actor_through_the_qp():
     """With the QP's Jacobian, the actor gets a policy gradient; the stored context is used."""
     ppo = make_ppo("implicit", num_envs=8)
