@@ -100,6 +100,18 @@ def part2() -> dict:
     return out
 
 
+def seed_cells(seeds: list[dict]) -> dict[str, str]:
+    """The per-training-seed table cells of ``part2``-style records (this file's and
+    ``where.py``'s): the losses and their median and mean, hard/go1 success and its mean."""
+    loss = [100 * s["loss"] for s in seeds]
+    hard = [100 * s["hard_go1_success"] for s in seeds]
+    return {"loss": " / ".join(f"{x:+.1f}" for x in loss) + " %",
+            "median": f"{statistics.median(loss):+.1f} %",
+            "mean": f"{statistics.mean(loss):+.1f} %",
+            "hard": " / ".join(f"{x:.1f}" for x in hard),
+            "hard_mean": f"{statistics.mean(hard):.1f}"}
+
+
 def markdown(res: dict, runs: dict) -> str:
     lines = ["# BLCT's execution time under go1, decomposed", "",
              "Standard split, success % / collision % / execution time s (over successes),",
@@ -125,12 +137,9 @@ def markdown(res: dict, runs: dict) -> str:
                   "| config | ideal → go1 loss per seed | median | hard/go1 success % per seed |"
                   " mean |", "|---|---|---|---|---|"]
         for label, seeds in runs.items():
-            loss = [100 * s["loss"] for s in seeds]
-            hard = [100 * s["hard_go1_success"] for s in seeds]
-            lines.append(f"| {label} | {' / '.join(f'{x:+.1f}' for x in loss)} % | "
-                         f"{statistics.median(loss):+.1f} % | "
-                         f"{' / '.join(f'{x:.1f}' for x in hard)} | "
-                         f"{statistics.mean(hard):.1f} |")
+            c = seed_cells(seeds)
+            lines.append(f"| {label} | {c['loss']} | {c['median']} | {c['hard']} | "
+                         f"{c['hard_mean']} |")
         lines.append("")
     return "\n".join(lines)
 

@@ -36,6 +36,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from exec_time import seed_cells  # this folder's sibling script (on sys.path when run)
 
 from blct import scenarios
 from blct.experiments.evaluate import evaluate
@@ -78,8 +79,7 @@ def trace(method: str, scenario: str, checkpoint: str, world: str, seed: int) ->
     res = evaluate(controller, scenario, params, seed=seed)
     d = torch.stack(dist).double().numpy()  # (T, I)
     steps = np.rint(res.execution_time / params.dt).astype(int)
-    alive = np.arange(d.shape[0])[:, None] < np.where(res.success | res.collision
-                                                       | res.timeout, steps, d.shape[0])[None]
+    alive = np.arange(d.shape[0])[:, None] < steps[None]  # every episode ends (time limit)
     reach = {}
     for f in FRACTIONS:
         hit = d <= f * d[0][None]
@@ -190,14 +190,11 @@ def markdown(res: dict, coefs: dict) -> str:
                   "| projection_coef | ideal s | go1 s | loss per seed | median | mean | "
                   "hard/go1 success % per seed | mean |", "|---|---|---|---|---|---|---|---|"]
         for coef, seeds in coefs.items():
-            loss = [100 * s["loss"] for s in seeds]
-            hard = [100 * s["hard_go1_success"] for s in seeds]
+            c = seed_cells(seeds)
             lines.append(
                 f"| {coef} | {statistics.mean(s['ideal_s'] for s in seeds):.3f} | "
-                f"{statistics.mean(s['go1_s'] for s in seeds):.3f} | "
-                f"{' / '.join(f'{x:+.1f}' for x in loss)} % | {statistics.median(loss):+.1f} % | "
-                f"{statistics.mean(loss):+.1f} % | {' / '.join(f'{x:.1f}' for x in hard)} | "
-                f"{statistics.mean(hard):.1f} |")
+                f"{statistics.mean(s['go1_s'] for s in seeds):.3f} | {c['loss']} | "
+                f"{c['median']} | {c['mean']} | {c['hard']} | {c['hard_mean']} |")
     lines.append("")
     return "\n".join(lines)
 
