@@ -5,7 +5,6 @@ pass through a differentiable lower-level QP. Nothing here knows about robots.
 importing :mod:`bilevel` does not.
 """
 
-from bilevel import _moved
 from bilevel.ball import BallLayer, BallProblem
 from bilevel.info import FAILED, RELAXED, SOLVED, STATUS_NAMES, QPInfo
 from bilevel.lower_level import LowerLevel
@@ -23,5 +22,3 @@ __all__ = [
     "PPO", "PPOConfig", "BatchedEnv", "GymVectorAdapter", "BallLayer", "BallProblem",
     "SOLVED", "RELAXED", "FAILED", "STATUS_NAMES",
 ]
-
-_moved.install(_moved.BILEVEL_MOVES)

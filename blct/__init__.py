@@ -14,7 +14,6 @@ except ModuleNotFoundError as _exc:  # the library alone was installed (pip inst
         "pip install 'bilevel[blct]', or bash scripts/setup.sh for everything"
     ) from _exc
 
-from bilevel import _moved
 from blct.config import SimParams as _SimParams
 
 ENV_ID = "blct/DQCT-v0"
@@ -28,5 +27,3 @@ if ENV_ID not in _gym.registry:
     )
 
 __all__ = ["ENV_ID"]
-
-_moved.install(_moved.BLCT_MOVES)

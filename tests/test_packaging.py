@@ -131,8 +131,7 @@ BLOCKED_IMPORT = textwrap.dedent("""
     import bilevel
     from bilevel import QP, QPLayer
     for mod in pkgutil.walk_packages(bilevel.__path__, "bilevel."):
-        if mod.name != "bilevel._moved":
-            __import__(mod.name)
+        __import__(mod.name)
     y = torch.tensor([[3.0, -0.5], [0.2, -4.0]], dtype=torch.float64)
     G = torch.cat([torch.eye(2), -torch.eye(2)]).double()
     qp = QP.least_squares(torch.eye(2).double(), y, G, torch.ones(4, dtype=torch.float64))
