@@ -14,7 +14,8 @@ from typing import Any
 import torch
 from torch import Tensor
 
-from bilevel.rl.envs import Context, GymVectorAdapter
+from bilevel.rl.envs import GymVectorAdapter
+from bilevel.rl.policy import Context
 
 from .tasks import VIOLATION_TOL
 

@@ -31,7 +31,8 @@ from torch import Tensor
 from tqdm import tqdm
 
 from bilevel import BallLayer, BilevelPolicy, GymVectorAdapter, QPLayer
-from bilevel.rl.ppo import PPO, PPOConfig
+from bilevel.rl.config import PPOConfig
+from bilevel.rl.ppo import PPO
 
 from .monitor import ConstraintMonitor
 from .reference import compare

@@ -26,8 +26,9 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from bilevel import BilevelPolicy  # noqa: E402
+from bilevel.rl.config import PPOConfig  # noqa: E402
 from bilevel.rl.envs import GymVectorAdapter  # noqa: E402
-from bilevel.rl.ppo import PPO, PPOConfig  # noqa: E402
+from bilevel.rl.ppo import PPO  # noqa: E402
 
 GOAL = -250.0
 

@@ -9,12 +9,14 @@ from bilevel.ball import BallLayer, BallProblem
 from bilevel.info import FAILED, RELAXED, SOLVED, STATUS_NAMES, QPInfo
 from bilevel.lower_level import LowerLevel
 from bilevel.nls.problem import NLSInfo, NLSProblem
-from bilevel.nls.theseus_layer import NLSLayer, TheseusNotInstalled
+from bilevel.nls.theseus_extra import TheseusNotInstalled
+from bilevel.nls.theseus_layer import NLSLayer
 from bilevel.qp.layer import QPLayer
 from bilevel.qp.problem import QP
+from bilevel.rl.config import PPOConfig
 from bilevel.rl.envs import BatchedEnv, GymVectorAdapter
 from bilevel.rl.policy import BilevelPolicy, Evaluation, PolicyStep
-from bilevel.rl.ppo import PPO, PPOConfig
+from bilevel.rl.ppo import PPO
 
 __all__ = [
     "QP", "QPLayer", "QPInfo", "LowerLevel", "BilevelPolicy", "PolicyStep", "Evaluation",

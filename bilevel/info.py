@@ -10,7 +10,7 @@ from torch import Tensor
 
 SOLVED = 0
 """Solved to tolerance. For the native backend the point and multipliers carry a
-scale-free KKT certificate (:func:`bilevel.qp.native.certify`: feasibility, λ ≥ 0,
+scale-free KKT certificate (:func:`bilevel.qp.certify.certify`: feasibility, λ ≥ 0,
 complementarity and stationarity, each relative to the magnitudes of its terms)."""
 RELAXED = 1
 """Infeasible: the returned point minimises the elastic (ℓ1-slack) relaxation."""

@@ -7,7 +7,8 @@ import pytest
 import torch
 
 from bilevel import BilevelPolicy
-from bilevel.rl.ppo import PPO, PPOConfig
+from bilevel.rl.config import PPOConfig
+from bilevel.rl.ppo import PPO
 from tests.test_ppo import PointEnv, point_lower
 
 torch.set_num_threads(1)

@@ -2,7 +2,7 @@
 
 The QP solve and adjoint (bilevel.qp.active_set) and the simulator's fused step
 (blct.sim.step_kernels) split a batch into contiguous chunks when torch is allowed more than
-one thread (bilevel.qp.kernels.launch); each instance runs the same code either way.
+one thread (bilevel._numba.launch); each instance runs the same code either way.
 """
 
 from __future__ import annotations

@@ -10,8 +10,9 @@ from torch import Tensor, nn
 
 from bilevel import BallLayer, BilevelPolicy, LowerLevel, QPLayer
 from bilevel.info import SOLVED, QPInfo
-from bilevel.nls.theseus_layer import theseus_available
-from bilevel.rl.ppo import PPO, PPOConfig
+from bilevel.nls.theseus_extra import theseus_available
+from bilevel.rl.config import PPOConfig
+from bilevel.rl.ppo import PPO
 from tests.test_ppo import PointEnv
 
 torch.set_num_threads(1)

@@ -11,8 +11,10 @@ import torch
 from torch import Tensor, nn
 
 from bilevel import QP, BilevelPolicy
+from bilevel.rl.config import PPOConfig
 from bilevel.rl.envs import BatchedEnv, index_context
-from bilevel.rl.ppo import PPO, PPOConfig, compute_gae
+from bilevel.rl.ppo import PPO
+from bilevel.rl.rollout import compute_gae
 
 torch.set_num_threads(1)
 

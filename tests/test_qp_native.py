@@ -11,7 +11,8 @@ import pytest
 import torch
 
 from bilevel import QP, RELAXED, SOLVED, QPLayer
-from bilevel.qp.native import NativeOptions
+from bilevel._numba import AVAILABLE
+from bilevel.qp.options import NativeOptions
 from tests.qp_cases import clarabel_solve, random_qp
 
 # (batch, n, m, p): the DQCT size first, then larger ones; 1200 instances in all.
@@ -168,9 +169,7 @@ def test_equality_only_and_unconstrained():
 
 def test_compiled_kernel_matches_the_torch_interior_point():
     """The numba interior point is the same algorithm: identical solutions after polish."""
-    from bilevel.qp import kernels
-
-    if not kernels.AVAILABLE:
+    if not AVAILABLE:
         pytest.skip("numba not importable")
     qp = random_qp(300, 5, 24, seed=21, active_fraction=0.1).expanded()
     G, h = qp.G.clone(), qp.h.clone()
@@ -196,9 +195,9 @@ def test_active_set_certifies_feasible_instances_and_hands_off_the_rest():
     """Feasible instances stay in the compiled active-set path (its factors are kept for
     the backward pass); infeasible ones go to the interior point's elastic relaxation and
     come back identical to what the interior point alone returns."""
-    from bilevel.qp import kernels, native
+    from bilevel.qp import native
 
-    if not kernels.AVAILABLE:
+    if not AVAILABLE:
         pytest.skip("numba not importable")
     qp = random_qp(200, 5, 24, seed=31, active_fraction=0.1).expanded()
     G, h = qp.G.clone(), qp.h.clone()

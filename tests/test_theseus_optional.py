@@ -22,18 +22,18 @@ def run(code: str) -> subprocess.CompletedProcess:
 
 def test_missing_theseus_gives_the_install_command(monkeypatch):
     import bilevel
-    from bilevel.nls import theseus_layer
+    from bilevel.nls import theseus_costs, theseus_extra
 
     monkeypatch.setitem(sys.modules, "theseus", None)
-    theseus_layer._theseus_classes.cache_clear()
+    theseus_costs._theseus_classes.cache_clear()
     try:
-        assert not theseus_layer.theseus_available()
+        assert not theseus_extra.theseus_available()
         with pytest.raises(ImportError, match="scripts/install_theseus.sh") as err:
             bilevel.NLSLayer()
         assert isinstance(err.value, bilevel.TheseusNotInstalled)
         assert "theseus-ai" in str(err.value)
     finally:  # monkeypatch puts the real module back; drop the cached failure
-        theseus_layer._theseus_classes.cache_clear()
+        theseus_costs._theseus_classes.cache_clear()
 
 
 def test_packages_import_without_theseus():

@@ -15,7 +15,7 @@ import torch
 from test_ppo import make_ppo
 from torch import nn
 
-from bilevel.rl.ppo import Adam
+from bilevel.rl.adam import Adam
 
 torch.set_num_threads(1)
 

@@ -14,6 +14,7 @@ import torch
 from torch import Tensor
 
 from bilevel.nls.problem import NLSProblem, Residual, _as_rows
+from bilevel.nls.theseus_extra import require_theseus
 
 
 # --------------------------------------------------------------------------- jacobians
@@ -60,8 +61,6 @@ def _mv(M: Tensor, v: Tensor) -> Tensor:
 @functools.cache
 def _theseus_classes() -> tuple[Any, type, type]:
     """theseus and the two classes built on it (defined lazily: theseus is optional)."""
-    from bilevel.nls.theseus_layer import require_theseus  # (that module imports this one)
-
     th = require_theseus()
     CostFunction: Any = th.CostFunction  # theseus is untyped
     GaussNewton: Any = th.GaussNewton

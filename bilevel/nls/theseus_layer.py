@@ -39,7 +39,8 @@ instance rejected its step. Status comes from our own certificate (stationarity 
 feasibility at the returned point), not from theseus' error-change test.
 
 theseus-ai is optional (``bash scripts/install_theseus.sh``); ``import bilevel`` works
-without it and constructing an :class:`NLSLayer` then raises :class:`TheseusNotInstalled`.
+without it and constructing an :class:`NLSLayer` then raises
+:class:`~bilevel.nls.theseus_extra.TheseusNotInstalled`.
 """
 
 from __future__ import annotations
@@ -54,7 +55,7 @@ from torch import Tensor, nn
 
 from bilevel.info import FAILED, RELAXED, SOLVED
 from bilevel.nls.problem import NLSInfo, NLSProblem
-from bilevel.nls.theseus_costs import _index, _jacobian, _mv, _theseus_classes  # noqa: F401
+from bilevel.nls.theseus_costs import _theseus_classes
 from bilevel.qp.problem import QP
 
 Gradient = Literal["implicit", "unrolled", "truncated", "detached"]
@@ -62,39 +63,6 @@ Optimizer = Literal["gauss_newton", "levenberg_marquardt"]
 GRADIENTS = ("implicit", "unrolled", "truncated", "detached")
 OPTIMIZERS = ("gauss_newton", "levenberg_marquardt")
 LINEAR_SOLVERS = ("cholesky", "lu")
-INSTALL_COMMAND = "bash scripts/install_theseus.sh"
-
-
-class TheseusNotInstalled(ImportError):
-    """theseus-ai (the optional extra behind :class:`NLSLayer`) is not importable."""
-
-
-def require_theseus() -> Any:
-    """Import theseus (silencing its warning about the optional CHOLMOD solver) or raise
-    :class:`TheseusNotInstalled` naming the install command."""
-    try:
-        with warnings.catch_warnings():
-            warnings.filterwarnings("ignore", message=".*skparse.*")
-            import theseus
-    except ImportError as exc:
-        raise TheseusNotInstalled(
-            f"the theseus backend (bilevel.NLSLayer) needs theseus-ai, which cannot be "
-            f"imported here ({exc}). Install it into the project's venv with "
-            f"`{INSTALL_COMMAND}` (torch first, then theseus-ai==0.2.3 with "
-            f"--no-build-isolation --no-deps and its pure-python dependencies; "
-            f"see docs/install.md)."
-        ) from exc
-    return theseus
-
-
-def theseus_available() -> bool:
-    try:
-        require_theseus()
-    except TheseusNotInstalled:
-        return False
-    return True
-
-
 # --------------------------------------------------------------------------- the layer
 class NLSLayer(nn.Module):
     """Solve a batch of constrained nonlinear least-squares problems with theseus.

@@ -17,7 +17,7 @@ recomputed from the equality-constrained KKT system on ``A`` (not accumulated fr
 steps), so the result is exact to rounding. An instance is *certified* when no row is
 violated beyond ``feas_tol · (1 + |h_j| + Σ_i |g_ji z_i|)``, every multiplier is
 non-negative, and the returned point passes the scale-free KKT certificate of
-:func:`bilevel.qp.native.certify` to ``cert_tol`` (the floors of the first two tests are
+:func:`bilevel.qp.certify.certify` to ``cert_tol`` (the floors of the first two tests are
 right at unit scale only; far from it the certificate decides). Instances the method
 finds infeasible, or that hit the step cap, or whose data are not positive definite, or
 that fail the certificate, are flagged and handed back to the interior point and its
@@ -50,7 +50,6 @@ import math
 import numpy as np
 
 from bilevel._numba import njit, prange
-from bilevel.qp.certify_kernels import _log2_near, certify_batch, scaling_batch  # noqa: F401
 
 FAST = {"nsz", "arcp", "contract", "reassoc"}  # no nnan/ninf: inf and NaN tests stay exact
 
@@ -151,7 +150,7 @@ def _zscale(qmax, Qmax, zmax, G, h, m, n):
     max_j |h_j| / ‖g_j‖∞)) over what is positive — what the data say z's size is (the
     smaller of the two, as ‖q‖/‖Q‖ overstates it for an ill-conditioned Q whose
     constraints bind, and far rows overstate it when none binds); see
-    :class:`bilevel.qp.native.Scaling`, which picks σ the same way."""
+    :class:`bilevel.qp.scaling.Scaling`, which picks σ the same way."""
     obj = qmax / Qmax
     rows = 0.0
     for j in range(m):
@@ -382,7 +381,7 @@ def _solve_range(lo, hi, Q, q, G, h, feas_tol, cert_tol, max_steps, z_out, lam_o
                     lam[j] = max(lam[j], 0.0)
         # Residuals of what is returned, max(Gz − h)₊ and ‖Qz + q + Gᵀλ‖∞, and the
         # certificate CERTIFIED requires: the scale-free KKT test of
-        # bilevel.qp.native.certify to cert_tol, with z's scale from _zscale. (The tests
+        # bilevel.qp.certify.certify to cert_tol, with z's scale from _zscale. (The tests
         # above have absolute floors, 1 + |h_j| and 1 + ‖q‖∞, cheap and right at unit
         # scale; far from it this certificate decides, and what fails it goes to the
         # equilibrated interior point.) Lower bounds of the tolerances settle nearly
@@ -626,7 +625,7 @@ def _adjoint_range(lo, hi, Q, G, z, lam, binding, violated, rho, use, factored, 
 
 
 # Entry points: the same per-instance code on one thread, or over contiguous chunks of the
-# batch on ``chunks`` threads (bit-identical results; see bilevel.qp.kernels.launch).
+# batch on ``chunks`` threads (bit-identical results; see bilevel._numba.launch).
 @njit(cache=True, fastmath=FAST, error_model="numpy")
 def solve_batch(Q, q, G, *args):
     """:func:`_solve_range` over the whole batch."""

@@ -9,9 +9,9 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from bilevel._numba import launch
 from bilevel.info import FAILED
 from bilevel.qp._ops import _numpy, _rows
-from bilevel.qp.kernels import launch
 from bilevel.qp.solution import CompiledFactors, NativeSolution
 
 # Gradients w.r.t. (Q, q, G, h, A, b); the last two are None without equality rows.

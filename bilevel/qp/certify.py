@@ -9,6 +9,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from bilevel._numba import AVAILABLE
 from bilevel.qp._ops import _mtv, _mv, _numpy
 from bilevel.qp.problem import QP
 
@@ -40,19 +41,17 @@ def _certify(qp: QP, z: Tensor, lam: Tensor, nu: Tensor | None, violated: Tensor
              tol: float, zscale: Tensor | float = 1.0) -> tuple[Tensor, Tensor | None]:
     """:func:`certify`, and where the compiled kernel ran (CPU, float64, no equality
     rows) also the residuals QPInfo reports, (B, 2); else None."""
-    from bilevel.qp import kernels
-
     Q, q, G, h, A, b = qp.Q, qp.q, qp.G, qp.h, qp.A, qp.b
     zs = torch.as_tensor(zscale, dtype=z.dtype, device=z.device).expand(z.shape[0])
-    if (kernels.AVAILABLE and A is None and z.device.type == "cpu"
+    if (AVAILABLE and A is None and z.device.type == "cpu"
             and z.dtype == torch.float64 and z.shape[0] > 0):
-        from bilevel.qp import active_set
+        from bilevel.qp import certify_kernels
 
         B = z.shape[0]
         ok_np, res_np = np.empty(B, dtype=np.bool_), np.empty((B, 2))
         Qn = _numpy(Q[:1]) if B > 1 and Q.stride(0) == 0 else _numpy(Q)
-        active_set.certify_batch(Qn, _numpy(q), _numpy(G), _numpy(h), _numpy(z), _numpy(lam),
-                                 violated.numpy(), tol, _numpy(zs), ok_np, res_np)
+        certify_kernels.certify_batch(Qn, _numpy(q), _numpy(G), _numpy(h), _numpy(z),
+                                      _numpy(lam), violated.numpy(), tol, _numpy(zs), ok_np, res_np)
         return torch.from_numpy(ok_np), torch.from_numpy(res_np)
     az = z.abs()
     Qa = Q.abs()

@@ -18,14 +18,14 @@ FAST = {"nsz", "arcp", "contract", "reassoc"}  # as bilevel.qp.active_set.FAST
 @njit(cache=True, fastmath=FAST, error_model="numpy")
 def _log2_near(x):
     """The exponent k of the power of two nearest to x > 0 (round(log2 x), as
-    bilevel.qp.native._pow2; x = m·2^e with m in [0.5, 1), and log2 m ≥ −½ iff m ≥ √½)."""
+    bilevel.qp.scaling._pow2; x = m·2^e with m in [0.5, 1), and log2 m ≥ −½ iff m ≥ √½)."""
     m, e = math.frexp(x)
     return e if m >= 0.7071067811865476 else e - 1
 
 
 @njit(cache=True, fastmath=FAST, error_model="numpy")
 def scaling_batch(Q, q, G, h, c_out, s_out, sigma_out):
-    """The factors of :class:`bilevel.qp.native.Scaling` for problems without equality rows,
+    """The factors of :class:`bilevel.qp.scaling.Scaling` for problems without equality rows,
     in one pass (the torch version is ≈ 25 small ops, most of the path's overhead for
     small batches). Returns whether every factor is within 2^±4 of 1."""
     B = G.shape[0]
@@ -77,7 +77,7 @@ def scaling_batch(Q, q, G, h, c_out, s_out, sigma_out):
 
 @njit(cache=True, fastmath=FAST, error_model="numpy")
 def certify_batch(Q, q, G, h, z, lam, violated, tol, zs, ok_out, res_out):
-    """:func:`bilevel.qp.native.certify` for problems without equality rows, compiled (the
+    """:func:`bilevel.qp.certify.certify` for problems without equality rows, compiled (the
     torch version's passes over G cost more than the rest of the interior-point path's
     bookkeeping), plus the residuals QPInfo reports: ``res_out[b] = (max over the rows
     not carried as violated of (Gz − h)₊, ‖Qz + q + Gᵀλ‖∞)``. Q may be shared (1, n, n).

@@ -15,6 +15,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from bilevel._numba import AVAILABLE
 from bilevel.qp._ops import _mtv, _mv
 
 
@@ -218,7 +219,7 @@ def run_interior_point(
     """The interior point on the compiled CPU kernel where it applies, else in torch."""
     from bilevel.qp import kernels
 
-    usable = A is None and G.device.type == "cpu" and kernels.AVAILABLE
+    usable = A is None and G.device.type == "cpu" and AVAILABLE
     if kernel == "numba" and not usable:
         raise ValueError("kernel='numba' needs numba, CPU tensors and no equality rows")
     if kernel == "torch" or not usable:

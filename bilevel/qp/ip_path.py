@@ -4,7 +4,6 @@ point, polish, elastic fallback, map back, certify (see :mod:`bilevel.qp.native`
 from __future__ import annotations
 
 from dataclasses import replace
-from typing import TYPE_CHECKING
 
 import torch
 from torch import Tensor
@@ -14,13 +13,11 @@ from bilevel.qp._ops import _mtv, _mv
 from bilevel.qp.certify import CERTIFY_TOL, _certify, _convex, _repair_duals, certify
 from bilevel.qp.elastic import _elastic, _elastic_kkt
 from bilevel.qp.interior_point import run_interior_point
+from bilevel.qp.options import NativeOptions
 from bilevel.qp.polish import _polish
 from bilevel.qp.problem import QP
 from bilevel.qp.scaling import Scaling
 from bilevel.qp.solution import NativeSolution
-
-if TYPE_CHECKING:
-    from bilevel.qp.native import NativeOptions
 
 
 def _solve_interior_point(qp: QP, opt: NativeOptions) -> NativeSolution:

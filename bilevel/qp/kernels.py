@@ -3,8 +3,8 @@
 Why: on a CPU the batched torch interior point is a loop of ≈60 small tensor operations
 per iteration whose per-call overhead dominates for the tiny QPs of this library (5
 variables, ≈30 rows). Here each instance runs the *same* Mehrotra predictor–corrector as
-:func:`bilevel.qp.native.interior_point` in compiled scalar code, one instance after another,
-with a hand-written Cholesky of the n×n reduced system. Compiled with numpy's error
+:func:`bilevel.qp.interior_point.interior_point` in compiled scalar code, one instance
+after another, with a hand-written Cholesky of the n×n reduced system. Compiled with numpy's error
 model: a division by zero gives inf/NaN (caught by the finiteness tests) rather than
 raising out of the batch. The active-set polish and the
 elastic fallback stay in torch (they run on the kernel's iterates), so results are the
@@ -19,7 +19,7 @@ import math
 
 import numpy as np
 
-from bilevel._numba import AVAILABLE, MIN_PER_THREAD, kernel_threads, launch, njit, prange  # noqa: F401
+from bilevel._numba import njit
 
 
 @njit(cache=True, error_model="numpy")
@@ -93,7 +93,7 @@ def _direction(G, H_L, r_d, r_in, w, s, r_c, dz, ds, dlam, rhs, Gdz, m, n):
 
 @njit(cache=True, error_model="numpy")
 def interior_point_batch(Q, q, G, h, tol, max_iter, z_out, s_out, lam_out, iters_out, conv_out):
-    """Mehrotra predictor–corrector per instance (see bilevel.qp.native.interior_point)."""
+    """Mehrotra predictor–corrector per instance (see bilevel.qp.interior_point.interior_point)."""
     B = G.shape[0]
     m = G.shape[1]
     n = G.shape[2]

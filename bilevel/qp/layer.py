@@ -22,6 +22,8 @@ from torch import Tensor, nn
 
 from bilevel.info import QPInfo
 from bilevel.qp import native
+from bilevel.qp.backward import implicit_backward
+from bilevel.qp.options import NativeOptions
 from bilevel.qp.problem import QP
 
 Backend = Literal["native", "cvxpylayers"]
@@ -43,7 +45,7 @@ class _NativeQPFunction(torch.autograd.Function):
     """Forward: :func:`bilevel.qp.native.solve`; backward: implicit KKT differentiation."""
 
     @staticmethod
-    def forward(ctx: Any, options: native.NativeOptions, holder: list, Q, q, G, h, A, b):
+    def forward(ctx: Any, options: NativeOptions, holder: list, Q, q, G, h, A, b):
         sol = native.solve(QP.trusted(Q, q, G, h, A, b), options)
         ctx.sol = sol
         ctx.options = options
@@ -54,7 +56,7 @@ class _NativeQPFunction(torch.autograd.Function):
 
     @staticmethod
     def backward(ctx: Any, grad_z: Tensor):
-        grads = native.implicit_backward(ctx.sol, grad_z, ctx.options.refine_steps)
+        grads = implicit_backward(ctx.sol, grad_z, ctx.options.refine_steps)
         like = ctx.shapes
         return (None, None, *(_reduce_to(g, x) for g, x in zip(grads, like)))
 
@@ -73,7 +75,7 @@ class QPLayer(nn.Module):
         solver: cvxpylayers only: the solver name (``None`` = diffcp's default, or e.g.
             ``"CLARABEL"``, ``"MOREAU"`` when installed).
         solver_args: cvxpylayers only: keyword arguments for the solver.
-        **native_options: fields of :class:`bilevel.qp.native.NativeOptions`.
+        **native_options: fields of :class:`bilevel.qp.options.NativeOptions`.
     """
 
     def __init__(
@@ -91,7 +93,7 @@ class QPLayer(nn.Module):
             raise ValueError(f"unknown gradient mode {gradient!r}; choose one of {GRADIENTS}")
         self.backend = backend
         self.gradient = gradient
-        self.options = native.NativeOptions(**native_options)
+        self.options = NativeOptions(**native_options)
         self._reference = None
         if backend == "cvxpylayers":
             from bilevel.qp.reference import CvxpyLayersQP

@@ -30,12 +30,13 @@ Algorithm of the interior-point path, per batch:
    Nothing raises for the batch; hopeless instances are flagged ``FAILED`` and get zero
    gradients.
 
-This path runs on an equilibrated copy of the batch (:class:`Scaling`: objective, rows
-and variables rescaled by powers of two, redundant equality rows made inert), because
-its tolerances have absolute floors that are only meaningful at unit scale. Whatever
-either path returns is SOLVED only if it passes :func:`certify`, a scale-free KKT test on
-the original data (at over-determined vertices after non-negative least-squares
-multipliers, :func:`_repair_duals`); a non-convex Q is FAILED.
+This path runs on an equilibrated copy of the batch
+(:class:`~bilevel.qp.scaling.Scaling`: objective, rows and variables rescaled by powers of
+two, redundant equality rows made inert), because its tolerances have absolute floors that
+are only meaningful at unit scale. Whatever either path returns is SOLVED only if it passes
+:func:`~bilevel.qp.certify.certify`, a scale-free KKT test on the original data (at
+over-determined vertices after non-negative least-squares multipliers,
+:func:`~bilevel.qp.certify._repair_duals`); a non-convex Q is FAILED.
 
 Backward (implicit differentiation): the KKT system of step 2 at the solution,
 ``[Q Aᵀ Cᵀ; A 0 0; C 0 0] [z; ν; μ] = [−q′; b; d]`` with C the binding rows, is
@@ -50,83 +51,30 @@ the solution map, i.e. an element of its B-subdifferential; which one is not spe
 For an elastic solution, violated rows enter with their fixed multiplier ρ (through
 ``q′ = q + ρ Σ_viol Gᵢ``) and exactly tight rows as binding rows.
 
-Layout: this module holds the options and the dispatch (:func:`solve`, the active-set
-path); the interior-point path lives in :mod:`~bilevel.qp.ip_path` (driver),
+Layout: this module holds the dispatch (:func:`solve`, the active-set path); the options
+are :class:`~bilevel.qp.options.NativeOptions`; the interior-point path lives in
+:mod:`~bilevel.qp.ip_path` (driver),
 :mod:`~bilevel.qp.interior_point` (step 1), :mod:`~bilevel.qp.polish` (step 2),
 :mod:`~bilevel.qp.elastic` (step 3), :mod:`~bilevel.qp.scaling` and
 :mod:`~bilevel.qp.certify`; the KKT factorisation in :mod:`~bilevel.qp.kkt`, the result in
-:mod:`~bilevel.qp.solution` and the backward pass in :mod:`~bilevel.qp.backward`. Every
-name is re-exported here.
+:mod:`~bilevel.qp.solution` and the backward pass in :mod:`~bilevel.qp.backward`.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 import torch
 
+from bilevel._numba import AVAILABLE, launch
 from bilevel.info import SOLVED, QPInfo
-from bilevel.qp import kernels
-from bilevel.qp._ops import _contiguous, _mtv, _mv, _numpy, _rows, _view  # noqa: F401
-from bilevel.qp.backward import _compiled_backward, _torch_backward, implicit_backward  # noqa: F401
-from bilevel.qp.certify import CERTIFY_TOL, _certify, _convex, _repair_duals, certify  # noqa: F401
-from bilevel.qp.elastic import _elastic, _elastic_kkt  # noqa: F401
-from bilevel.qp.interior_point import (  # noqa: F401
-    _direction,
-    _IPMResult,
-    _max_step,
-    _Newton,
-    _safe_cholesky,
-    _write_back,
-    interior_point,
-    run_interior_point,
-)
-from bilevel.qp.ip_path import _solve_interior_point, _solve_scaled  # noqa: F401
-from bilevel.qp.kernels import launch
-from bilevel.qp.kkt import KKTFactor, _binding_solve, binding_kkt  # noqa: F401
-from bilevel.qp.polish import _polish  # noqa: F401
+from bilevel.qp._ops import _contiguous, _numpy, _view
+from bilevel.qp.certify import CERTIFY_TOL
+from bilevel.qp.ip_path import _solve_interior_point
+from bilevel.qp.options import NativeOptions
 from bilevel.qp.problem import QP
-from bilevel.qp.scaling import Scaling, _inverse_scale, _pow2, _row_space  # noqa: F401
 from bilevel.qp.solution import CompiledFactors, NativeSolution
-
-
-@dataclass(frozen=True)
-class NativeOptions:
-    """Solver settings. ``None`` tolerances pick a dtype-appropriate default."""
-
-    max_iter: int = 40
-    tol: float | None = None  # interior-point stopping tolerance (relative)
-    elastic_penalty: float = 1e3  # ρ of the ℓ1 relaxation, scaled by (1 + ‖q‖∞)
-    polish: bool = True
-    regularization: float | None = None  # δ of the KKT regularisation (relative)
-    refine_steps: int = 1
-    kernel: str = "auto"  # "auto" (compiled code on CPU when possible) | "torch" | "numba"
-    # "auto": the compiled dual active-set method where it applies (CPU, no equality rows,
-    # kernel != "torch"), with the interior point for what it cannot certify;
-    # "interior_point": always the interior point (+ polish, elastic fallback).
-    method: str = "auto"
-    active_set_tol: float = 1e-10  # relative row violation the active-set method accepts
-
-    def __post_init__(self) -> None:
-        if self.kernel not in ("auto", "torch", "numba"):
-            raise ValueError(f"NativeOptions.kernel must be auto|torch|numba, not {self.kernel!r}")
-        if self.method not in ("auto", "interior_point"):
-            raise ValueError(
-                f"NativeOptions.method must be auto|interior_point, not {self.method!r}")
-        if self.max_iter < 1:
-            raise ValueError(f"NativeOptions.max_iter must be ≥ 1, got {self.max_iter}")
-
-    def resolved_tol(self, dtype: torch.dtype) -> float:
-        if self.tol is not None:
-            return self.tol
-        return 1e-9 if dtype == torch.float64 else 1e-5
-
-    def resolved_delta(self, dtype: torch.dtype) -> float:
-        if self.regularization is not None:
-            return self.regularization
-        return 1e-11 if dtype == torch.float64 else 1e-6
 
 
 def solve(qp: QP, options: NativeOptions = NativeOptions()) -> NativeSolution:
@@ -152,7 +100,7 @@ def _solve_wide(qp: QP, options: NativeOptions) -> NativeSolution:
 
 
 def _compiled_applies(qp: QP, opt: NativeOptions) -> bool:
-    return (kernels.AVAILABLE and opt.kernel != "torch" and qp.A is None
+    return (AVAILABLE and opt.kernel != "torch" and qp.A is None
             and qp.G.is_cpu)
 
 
@@ -230,9 +178,3 @@ def _solve_active_set(qp: QP, opt: NativeOptions) -> NativeSolution:
     return NativeSolution(zt, info, qp, active, None, violated, rho,
                           opt.resolved_delta(G.dtype), None, compiled=True, factors=factors)
 
-
-__all__ = [
-    "CERTIFY_TOL", "NativeOptions", "NativeSolution", "CompiledFactors", "KKTFactor", "Scaling",
-    "solve", "certify", "implicit_backward", "interior_point", "run_interior_point",
-    "binding_kkt",
-]

@@ -3,17 +3,13 @@ point is certified (three rounds of binding-set guesses)."""
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING
-
 import torch
 from torch import Tensor
 
 from bilevel.info import FAILED
 from bilevel.qp._ops import _mtv, _mv
 from bilevel.qp.kkt import KKTFactor, _binding_solve, binding_kkt
-
-if TYPE_CHECKING:
-    from bilevel.qp.native import NativeOptions
+from bilevel.qp.options import NativeOptions
 
 
 def _polish(

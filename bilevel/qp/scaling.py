@@ -9,6 +9,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from bilevel._numba import AVAILABLE
 from bilevel.qp._ops import _mtv, _mv, _numpy
 from bilevel.qp.problem import QP
 
@@ -51,18 +52,16 @@ class Scaling:
 
     @staticmethod
     def of(qp: QP) -> tuple[QP, Scaling]:
-        from bilevel.qp import kernels
-
         Q, q, G, h, A, b = qp.Q, qp.q, qp.G, qp.h, qp.A, qp.b
-        if (kernels.AVAILABLE and A is None and G.device.type == "cpu"
+        if (AVAILABLE and A is None and G.device.type == "cpu"
                 and G.dtype == torch.float64 and G.shape[0] > 0):
-            from bilevel.qp import active_set
+            from bilevel.qp import certify_kernels
 
             B, m = h.shape
             c_np, s_np, sigma_np = np.empty(B), np.empty((B, m)), np.empty(B)
             Qn = _numpy(Q[:1]) if B > 1 and Q.stride(0) == 0 else _numpy(Q)
-            near = active_set.scaling_batch(Qn, _numpy(q), _numpy(G), _numpy(h), c_np, s_np,
-                                            sigma_np)
+            near = certify_kernels.scaling_batch(Qn, _numpy(q), _numpy(G), _numpy(h), c_np,
+                                                 s_np, sigma_np)
             c, s = torch.from_numpy(c_np), torch.from_numpy(s_np)
             sigma = torch.from_numpy(sigma_np)
             if near:

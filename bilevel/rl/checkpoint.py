@@ -4,16 +4,45 @@ numbers (loadable with ``torch.load(weights_only=True)``)."""
 from __future__ import annotations
 
 from dataclasses import fields
-from typing import TYPE_CHECKING, Any
+from typing import Any, Protocol
 
 import torch
-from torch import Tensor
+from torch import Tensor, nn
 
-if TYPE_CHECKING:
-    from bilevel.rl.ppo import PPO
+from bilevel.rl.adam import Adam
+from bilevel.rl.config import PPOConfig
+from bilevel.rl.normalize import RewardScaler, RunningMeanStd
+from bilevel.rl.policy import Context
 
 
-def state_dict(ppo: PPO) -> dict[str, Any]:
+class Trainer(Protocol):
+    """The training state a checkpoint holds (:class:`bilevel.rl.ppo.PPO` is one; named by
+    what is read here, so this module needs nothing of the algorithm's)."""
+
+    global_step: int
+    iteration: int
+    total_steps: int | None
+    _next_obs: Tensor | None
+    _next_context: Context
+
+    @property
+    def policy(self) -> nn.Module: ...
+    @property
+    def env(self) -> Any: ...
+    @property
+    def optimizer(self) -> Adam: ...
+    @property
+    def obs_rms(self) -> RunningMeanStd | None: ...
+    @property
+    def reward_scaler(self) -> RewardScaler | None: ...
+    @property
+    def config(self) -> PPOConfig: ...
+    @property
+    def device(self) -> torch.device: ...
+    def _to_device(self, context: Context) -> Context: ...
+
+
+def state_dict(ppo: Trainer) -> dict[str, Any]:
     """Everything needed to resume exactly; loadable with ``torch.load(weights_only=True)``."""
     rng: dict[str, Tensor] = {"torch": torch.get_rng_state()}
     if ppo.device.type == "cuda":
@@ -41,7 +70,7 @@ def state_dict(ppo: PPO) -> dict[str, Any]:
     return state
 
 
-def load_state_dict(ppo: PPO, state: dict[str, Any]) -> None:
+def load_state_dict(ppo: Trainer, state: dict[str, Any]) -> None:
     """Restore a :func:`state_dict` (the config is kept as constructed)."""
     ppo.policy.load_state_dict(state["policy"])
     ppo.optimizer.load_state_dict(state["optimizer"])

@@ -42,8 +42,7 @@ iterate, train, evaluate), kept whole (≈ 390 lines, which puts this file over 
 400) so that it reads top to bottom as one page of CleanRL does; its pieces live beside
 it: :mod:`~bilevel.rl.config` (:class:`PPOConfig`), :mod:`~bilevel.rl.rollout` (storage,
 GAE), :mod:`~bilevel.rl.normalize` (observation / reward normalisation),
-:mod:`~bilevel.rl.adam` (the optimiser) and :mod:`~bilevel.rl.checkpoint` (resume state),
-all re-exported here.
+:mod:`~bilevel.rl.adam` (the optimiser) and :mod:`~bilevel.rl.checkpoint` (resume state).
 """
 
 from __future__ import annotations
@@ -58,11 +57,11 @@ from torch import Tensor, nn
 
 from bilevel.info import FAILED, RELAXED, SOLVED
 from bilevel.rl import checkpoint
-from bilevel.rl.adam import Adam, _scalar_dtype  # noqa: F401
+from bilevel.rl.adam import Adam
 from bilevel.rl.config import PPOConfig
-from bilevel.rl.envs import BatchedEnv, Context, index_context, map_context, stack_contexts
+from bilevel.rl.envs import BatchedEnv, index_context, map_context, stack_contexts
 from bilevel.rl.normalize import RewardScaler, RunningMeanStd
-from bilevel.rl.policy import BilevelPolicy
+from bilevel.rl.policy import BilevelPolicy, Context
 from bilevel.rl.rollout import Rollout, _ProjectionTally, compute_gae, explained_variance
 
 
@@ -462,6 +461,3 @@ class PPO:
         """Restore a :meth:`state_dict` (the config is kept as constructed)."""
         checkpoint.load_state_dict(self, state)
 
-
-__all__ = ["Adam", "PPO", "PPOConfig", "Rollout", "RunningMeanStd", "RewardScaler", "compute_gae",
-           "explained_variance"]

@@ -9,7 +9,7 @@ import torch
 from torch import Tensor
 
 from bilevel.info import FAILED, RELAXED, SOLVED
-from bilevel.rl.envs import Context
+from bilevel.rl.policy import Context
 
 
 def compute_gae(

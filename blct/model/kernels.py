@@ -8,6 +8,7 @@ the lower level's row kernels (collision-barrier and velocity rows) in
 
 from __future__ import annotations
 
+from bilevel._numba import AVAILABLE, njit
 from blct.lower.row_kernels import (
     DUPLICATE_TOL,
     OPPOSED,
@@ -24,7 +25,6 @@ from blct.lower.row_kernels import (
     velocity_rows_batch,
 )
 from blct.model.box_kernels import (
-    AVAILABLE,
     FAST,
     _any_overlap_env,
     _box_ray_starts,
@@ -39,7 +39,6 @@ from blct.model.box_kernels import (
     any_overlap_batch,
     box_rays_batch,
     cast_rays_batch,
-    njit,
     wall_frames_batch,
 )
 

@@ -14,7 +14,7 @@ walls never move) and geodesic grid by index.
 uses it on CPUs when numba is importable and keeps the torch path (the reference these are
 tested against in ``tests/test_sim_compiled.py``) for GPUs and ``compiled=False``. With
 ``torch.set_num_threads(k)``, k > 1, both passes split the batch over numba threads
-(:func:`bilevel.qp.kernels.launch`).
+(:func:`bilevel._numba.launch`).
 
 This module is the entry point that keeps the old names importable; the code lives in
 :mod:`blct.sim.world_kernels` (step, observation, context), :mod:`blct.sim.locomote_kernel`
