@@ -1,5 +1,5 @@
 """Per-decision latency of one team's decision at batch one: the training-time path against
-the onboard controller (blct.controller.onboard) on its three actor backends. One thread.
+the onboard controller (blct.controller) on its three actor backends. One thread.
 
 A decision is measured state → command: observation and lower-level rows, normalised
 observation, the actor's mean, the QP solve, the command. Paths:
@@ -55,9 +55,11 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from blct import scenarios  # noqa: E402
+from blct.checkpoint import load_checkpoint  # noqa: E402
 from blct.controller import CERTIFIED, Controller  # noqa: E402
-from blct.experiments.train import evaluation_ppo, load_checkpoint, sim_params  # noqa: E402
+from blct.experiments.build import evaluation_ppo  # noqa: E402
 from blct.sim.simulator import DQCTSim  # noqa: E402
+from blct.worlds import sim_params  # noqa: E402
 from tests.controller_cases import GO1_ROBUST, IDEAL, make_checkpoint, training_path  # noqa: E402
 
 PATHS = ("training-time (torch)", "controller numpy", "controller onnx", "controller torch")

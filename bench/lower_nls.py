@@ -40,7 +40,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from bilevel import QPLayer  # noqa: E402
 from blct import scenarios  # noqa: E402
 from blct.config import SimParams  # noqa: E402
-from blct.experiments.train import build_lower  # noqa: E402
+from blct.experiments.build import build_lower  # noqa: E402
 from blct.lower.nls import (  # noqa: E402
     DQCTNLSLowerLevel,
     next_pose_distances,

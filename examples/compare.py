@@ -39,6 +39,9 @@ from pathlib import Path
 
 from blct import scenarios
 from blct.experiments import compare
+from blct.experiments.checkpoints import parse_checkpoint_items
+from blct.experiments.paper import METHODS, SCENARIO_ORDER
+from blct.experiments.solvability import load_solvability, verify_solvability, write_solvability
 
 #: Worlds Table I can be run in.
 WORLDS = ("kinematic", "mujoco_planar", "mujoco_walking")
@@ -59,13 +62,13 @@ def instance_count(text: str) -> int:
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--scenarios", nargs="+", default=list(compare.SCENARIO_ORDER),
+    ap.add_argument("--scenarios", nargs="+", default=list(SCENARIO_ORDER),
                     choices=scenarios.SCENARIOS)
-    ap.add_argument("--methods", nargs="+", default=list(compare.METHODS),
-                    choices=compare.METHODS)
+    ap.add_argument("--methods", nargs="+", default=list(METHODS),
+                    choices=METHODS)
     ap.add_argument("--checkpoints", nargs="*", default=[],
                     help="method.scenario=path items or a JSON mapping (default: "
-                    "blct.experiments.compare.DEFAULT_CHECKPOINTS)")
+                    "blct.experiments.paper.DEFAULT_CHECKPOINTS)")
     ap.add_argument("--out", default=None,
                     help="output folder (default results/compare, or "
                     "results/compare/<world> for a MuJoCo world)")
@@ -106,8 +109,8 @@ def main(argv: list[str] | None = None) -> int:
         return planar(args)
     args.out = args.out or "results/compare"
     if args.verify_solvability:
-        data = compare.verify_solvability(args.scenarios)
-        path = compare.write_solvability(data, args.solvability or SOLVABILITY_OUT)
+        data = verify_solvability(args.scenarios)
+        path = write_solvability(data, args.solvability or SOLVABILITY_OUT)
         for s, tags in data["scenarios"].items():
             print(f"{s}: {sum(tags)}/{len(tags)} solvable "
                   f"(geometric pre-check: {sum(data['geometric'][s])})")
@@ -115,12 +118,12 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     tags = None
     if args.solvability is not None:
-        tags = compare.load_solvability(args.solvability)
+        tags = load_solvability(args.solvability)
         if tags is None:
             print(f"error: {args.solvability} not found", file=sys.stderr)
             return 2
     summary = compare.run_comparison(
-        args.scenarios, args.methods, compare.parse_checkpoint_items(args.checkpoints), args.out,
+        args.scenarios, args.methods, parse_checkpoint_items(args.checkpoints), args.out,
         instances=args.instances, gifs=not args.no_gifs, train_missing=not args.no_train,
         solvability=tags, alone=not args.no_alone, worlds=args.worlds, splits=args.splits,
         noise_seeds=args.noise_seeds,
@@ -150,11 +153,11 @@ def planar(args: argparse.Namespace) -> int:
               f"{', '.join(sorted(ACTUATORS))}", file=sys.stderr)
         return 2
     base = Path(args.out or f"results/compare/{args.world}")
-    tags = compare.load_solvability(args.solvability) if args.solvability else None
+    tags = load_solvability(args.solvability) if args.solvability else None
     for split in args.splits:
         out = base if split == "standard" else base / split
         summary = run_planar_comparison(
-            args.scenarios, args.methods, compare.parse_checkpoint_items(args.checkpoints),
+            args.scenarios, args.methods, parse_checkpoint_items(args.checkpoints),
             out, instances=args.instances, gifs=not args.no_gifs, actuators=args.actuators,
             workers=args.workers, solvability=tags, split=split)
         print()
@@ -174,11 +177,11 @@ def walking(args: argparse.Namespace) -> int:
     from blct.physics.walking.table import run_walking_comparison
 
     base = Path(args.out or f"results/compare/{args.world}")
-    tags = compare.load_solvability(args.solvability) if args.solvability else None
+    tags = load_solvability(args.solvability) if args.solvability else None
     for split in args.splits:
         out = base if split == "standard" else base / split
         summary = run_walking_comparison(
-            args.scenarios, args.methods, compare.parse_checkpoint_items(args.checkpoints),
+            args.scenarios, args.methods, parse_checkpoint_items(args.checkpoints),
             out, instances=args.instances, gifs=not args.no_gifs, workers=args.workers,
             solvability=tags, split=split, resume=args.resume)
         print()

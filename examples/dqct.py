@@ -28,9 +28,14 @@ import hydra
 from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig, OmegaConf
 
-from blct.experiments.job import format_summary, legacy_overrides, run_job
-from blct.experiments.run_config import ConfigError, unknown_command_line_keys
-from blct.experiments.train import CheckpointError
+from blct.checkpoint import CheckpointError
+from blct.experiments.job import (
+    format_summary,
+    legacy_overrides,
+    run_job,
+    unknown_command_line_keys,
+)
+from blct.experiments.run_config import ConfigError
 
 
 @hydra.main(version_base=None, config_path="pkg://blct.conf", config_name="dqct")

@@ -9,7 +9,7 @@ Writes into ``--out`` (default ``results/robustness``): ``table.md`` (success / 
 timeout per preset), ``subsets.md`` (success per subset under go1), ``margins.md``
 (minimum clearance, share of steps within 10 cm), ``heatmap_<grid>_<split>.png``,
 ``summary.json`` and ``per_instance.json``. Learned checkpoints default to
-``blct.experiments.compare.DEFAULT_CHECKPOINTS`` and are trained first when missing.
+``blct.experiments.paper.DEFAULT_CHECKPOINTS`` and are trained first when missing.
 """
 
 from __future__ import annotations
@@ -20,17 +20,18 @@ import time
 from pathlib import Path
 
 from blct import scenarios
-from blct.experiments import compare
+from blct.experiments.checkpoints import ensure_checkpoint, parse_checkpoint_items
+from blct.experiments.paper import DEFAULT_CHECKPOINTS, METHODS, SCENARIO_ORDER
 from blct.experiments.robustness import GRIDS, SIGMAS, TAUS, sweep
 from blct.experiments.robustness_tables import write_all
 
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--scenarios", nargs="+", default=list(compare.SCENARIO_ORDER),
+    ap.add_argument("--scenarios", nargs="+", default=list(SCENARIO_ORDER),
                     choices=scenarios.SCENARIOS)
-    ap.add_argument("--methods", nargs="+", default=list(compare.METHODS),
-                    choices=compare.METHODS)
+    ap.add_argument("--methods", nargs="+", default=list(METHODS),
+                    choices=METHODS)
     ap.add_argument("--splits", nargs="+", default=["standard", "hard"])
     ap.add_argument("--taus", nargs="+", type=float, default=list(TAUS))
     ap.add_argument("--sigmas", nargs="+", type=float, default=list(SIGMAS))
@@ -49,15 +50,15 @@ def main(argv: list[str] | None = None) -> int:
         ap.error("--taus and --sigmas must be >= 0")
 
     start = time.perf_counter()
-    given = compare.parse_checkpoint_items(args.checkpoints)
+    given = parse_checkpoint_items(args.checkpoints)
     checkpoints: dict[str, dict[str, str]] = {}
     for m in args.methods:
         if m not in ("rl", "blct"):
             continue
         for s in args.scenarios:
-            path = {**compare.DEFAULT_CHECKPOINTS.get(m, {}), **given.get(m, {})}.get(s)
+            path = {**DEFAULT_CHECKPOINTS.get(m, {}), **given.get(m, {})}.get(s)
             checkpoints.setdefault(m, {})[s] = str(
-                compare.ensure_checkpoint(m, s, path, train_missing=not args.no_train))
+                ensure_checkpoint(m, s, path, train_missing=not args.no_train))
     results = sweep(args.scenarios, args.methods, checkpoints, args.taus, args.sigmas,
                     args.grids, args.presets, args.seeds, args.splits, args.instances)
     meta = {"command": " ".join(["python examples/robustness.py", *sys.argv[1:]]),

@@ -25,7 +25,7 @@ if [ ! -f "$stamp" ] || [ "$(cat "$stamp")" != "$want" ]; then
   .venv/bin/python -m pip install -q -e ".[blct,dev,sweep,baselines,stats]"
   echo "$want" > "$stamp"
 fi
-# The optional deploy extra (ONNX export + ONNX Runtime, blct.controller.onboard): non-fatal, its
+# The optional deploy extra (ONNX export + ONNX Runtime, blct.controller): non-fatal, its
 # own stamp. Without it tests/test_onnx_export.py skips. BLCT_NO_DEPLOY=1 skips it.
 dstamp=".venv/.deploy-installed"
 dwant="$(grep -E '^deploy = ' pyproject.toml | sha256sum | cut -d' ' -f1)"

@@ -13,17 +13,11 @@ import numpy as np
 import torch
 
 from blct import scenarios
+from blct.checkpoint import load_checkpoint, save_checkpoint
+from blct.experiments.build import build_policy, evaluation_ppo, make_eval_sim, ppo_config
 from blct.experiments.job import compose
-from blct.experiments.train import (
-    build_policy,
-    evaluation_ppo,
-    load_checkpoint,
-    make_eval_sim,
-    ppo_config,
-    save_checkpoint,
-    sim_params,
-)
 from blct.sim.simulator import DQCTSim
+from blct.worlds import sim_params
 
 # Every world spelled out in full (the configuration's defaults may change)
 IDEAL = ["locomotion=ideal", "sim.lower.predict_lag=false", "sim.lower.tube=0.0"]

@@ -8,7 +8,7 @@ from pathlib import Path
 import pytest
 import torch
 
-from blct.experiments.train import CHECKPOINT_VERSION, CheckpointError, load_checkpoint
+from blct.checkpoint import CHECKPOINT_VERSION, CheckpointError, load_checkpoint
 
 
 def blob(**ppo) -> dict:

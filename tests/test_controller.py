@@ -1,4 +1,4 @@
-"""blct.controller.onboard: commands equal the training-time path (DQCTSim.observe_at + PPO.predict:
+"""blct.controller: commands equal the training-time path (DQCTSim.observe_at + PPO.predict:
 policy mean + QPLayer) on states from test-set rollouts — robust lower level off and on,
 ideal world and go1 — one team at a time and batched; the stop fallback; the inputs."""
 
@@ -12,14 +12,9 @@ import torch
 
 from bilevel.info import FAILED
 from blct import scenarios
-from blct.controller.onboard import (
-    CERTIFIED,
-    SOLVER,
-    STOPPED,
-    Controller,
-    ControllerError,
-    layout_from_walls,
-)
+from blct.controller.controller import CERTIFIED, SOLVER, STOPPED, Controller
+from blct.controller.errors import ControllerError
+from blct.controller.maps import layout_from_walls
 from tests.controller_cases import GO1_PLAIN, GO1_ROBUST, IDEAL, make_checkpoint, training_path
 
 TOL = 1e-6
@@ -121,7 +116,9 @@ def test_an_episode_through_the_controller_is_the_training_paths(ckpts, world, b
     """One team driven by the controller alone (its own last command) in the simulator
     takes the training-time path's commands step by step, and the last command it keeps is
     the simulator's (the executed one, saturated to the limits without a lower level)."""
-    from blct.experiments.train import evaluation_ppo, load_checkpoint, sim_params
+    from blct.checkpoint import load_checkpoint
+    from blct.experiments.build import evaluation_ppo
+    from blct.worlds import sim_params
     from tests.controller_cases import sim_at
 
     blob = load_checkpoint(ckpts[world])
@@ -153,7 +150,9 @@ def test_uncertified_solves_stop_or_take_the_training_solver(ckpts, rollouts):
     """Lag states driving the team sideways faster than the limits can undo make some QPs
     infeasible: the controller stops there (zeros), or with fallback="solver" returns the
     training-time solver's (relaxed) command, so it equals the training path everywhere."""
-    from blct.experiments.train import evaluation_ppo, load_checkpoint, sim_params
+    from blct.checkpoint import load_checkpoint
+    from blct.experiments.build import evaluation_ppo
+    from blct.worlds import sim_params
     from tests.controller_cases import sim_at
 
     r = rollouts["go1_robust"]
@@ -266,8 +265,8 @@ def test_a_lower_level_option_it_does_not_implement_is_refused(monkeypatch):
     import dataclasses
 
     from blct import config
-    from blct.controller.onboard import _check_lower_supported
-    from blct.experiments.train import sim_params
+    from blct.controller.controller import _check_lower_supported
+    from blct.worlds import sim_params
 
     @dataclasses.dataclass(frozen=True)
     class Lower(config.LowerParams):

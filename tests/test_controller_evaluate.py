@@ -10,10 +10,13 @@ import numpy as np
 import pytest
 
 from blct import scenarios
-from blct.controller.onboard import Controller, EvaluateController, evaluate_controller
+from blct.checkpoint import load_checkpoint
+from blct.controller.controller import Controller
+from blct.controller.evaluation import EvaluateController, evaluate_controller
 from blct.experiments import compare
+from blct.experiments.build import evaluation_ppo
 from blct.experiments.evaluate import evaluate, policy_controller
-from blct.experiments.train import evaluation_ppo, load_checkpoint, sim_params
+from blct.worlds import sim_params
 from tests.controller_cases import GO1_ROBUST, make_checkpoint
 
 
@@ -84,8 +87,8 @@ def test_run_evaluation_goes_through_the_onboard_controller(ckpt, tmp_path, monk
     """The command's evaluation, its robustness worlds and its GIF are driven by the onboard
     controller (one per world, with that world's parameters); the outcomes are the
     training-time path's."""
-    from blct.controller.onboard import OnboardEvaluation, onboard_evaluation
-    from blct.experiments.train import run_evaluation
+    from blct.controller.evaluation import OnboardEvaluation, onboard_evaluation
+    from blct.experiments.run_eval import run_evaluation
 
     blob = load_checkpoint(ckpt)
     cfg = {**blob["config"], "device": "cpu",

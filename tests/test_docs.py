@@ -16,8 +16,8 @@ OPTIONAL = ("blct.physics", "blct.baselines.rrtstar", "blct.controller.onnx_expo
 PAGES = ("index.html", "bilevel.html", "bilevel/qp.html", "bilevel/qp/layer.html",
          "bilevel/qp/native.html", "bilevel/nls.html", "bilevel/rl/ppo.html",
          "bilevel/rl/policy.html", "bilevel/rl/envs.html", "blct.html", "blct/sim/simulator.html",
-         "blct/lower/qp.html", "blct/envs/gym_env.html", "blct/experiments/job.html",
-         "blct/controller/onboard.html", "blct/scenarios.html")
+         "blct/lower/qp.html", "blct/envs/single.html", "blct/experiments/job.html",
+         "blct/controller/controller.html", "blct/scenarios.html")
 
 
 def test_api_reference_builds_without_the_optional_extras(tmp_path: Path):

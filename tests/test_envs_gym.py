@@ -13,8 +13,10 @@ from gymnasium.utils.env_checker import check_env
 
 import blct
 from bilevel.rl.envs import GymVectorAdapter
-from blct.envs.gym_env import DQCTEnv, DQCTVectorEnv
-from blct.viz.render import render_frame, write_episode_gif, write_gif
+from blct.envs.single import DQCTEnv
+from blct.envs.vector import DQCTVectorEnv
+from blct.experiments.gifs import write_episode_gif
+from blct.viz.render import render_frame, write_gif
 
 POOL = {"pool_size": 4}
 

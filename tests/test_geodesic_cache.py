@@ -12,8 +12,9 @@ import numpy as np
 import pytest
 
 from blct import scenarios
-from blct.scenarios import geodesic
-from blct.scenarios.geodesic import build_field, cache_dir, compute_field, field_key
+from blct.scenarios import geodesic, geodesic_cache
+from blct.scenarios.geodesic import build_field, compute_field, field_key
+from blct.scenarios.geodesic_cache import cache_dir
 
 
 @pytest.fixture
@@ -70,12 +71,12 @@ def test_a_corrupt_file_is_detected_rebuilt_and_rewritten(cache, damage):
         blob = bytearray()
     else:  # a valid file of another shape under this key
         other = np.zeros((3, 4), dtype=np.float32)
-        geodesic._write_cached(path, other)
+        geodesic_cache._write_cached(path, other)
         blob = bytearray(path.read_bytes())
     path.write_bytes(bytes(blob))
     rebuilt = compute_field(*args)
     assert np.array_equal(rebuilt, built)
-    assert geodesic._read_cached(path, built.shape) is not None  # rewritten, verifies again
+    assert geodesic_cache._read_cached(path, built.shape) is not None  # rewritten, verifies again
 
 
 def test_the_key_follows_every_input_and_the_code_version(monkeypatch):

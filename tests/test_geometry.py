@@ -11,10 +11,9 @@ from blct.model.geometry import (
     box_box_signed_distance,
     box_corners,
     boxes_overlap,
-    cast_rays,
     point_box_distance,
-    ray_box_intersection,
 )
+from blct.model.rays import cast_rays, ray_box_intersection
 
 shapely = pytest.importorskip("shapely")
 

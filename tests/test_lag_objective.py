@@ -110,7 +110,8 @@ def test_gradient_through_the_compensated_qp_matches_finite_differences():
 
 
 def test_option_is_validated_and_refused_by_the_onboard_controller():
-    from blct.controller.onboard import ControllerError, _check_lower_supported
+    from blct.controller.controller import _check_lower_supported
+    from blct.controller.errors import ControllerError
 
     with pytest.raises(ValueError, match="lag_objective"):
         LowerParams(lag_objective=1)  # type: ignore[arg-type]

@@ -23,7 +23,8 @@ from blct.experiments.job import compose
 from blct.experiments.run_config import ConfigError, validate
 from blct.model.kinematics import integrate, payload_frame_velocities, payload_twist_from_robots
 from blct.model.locomotion import N_STEP_PARAMS, PRESETS, STEP_PARAMS, LocomotionParams, preset
-from blct.sim.simulator import LOCOMOTION_FIELDS, DQCTSim
+from blct.sim.base import LOCOMOTION_FIELDS
+from blct.sim.simulator import DQCTSim
 
 CONF = Path(__file__).resolve().parent.parent / "blct" / "conf"
 POOL = scenarios.stack(scenarios.training_pool("left", 3))

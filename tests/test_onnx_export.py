@@ -1,5 +1,5 @@
-"""The exported actor (blct.controller.onboard.export_onnx): ONNX Runtime's mean equals torch's, and
-the controller on it gives the training-time commands. Skips without the deploy extra;
+"""The exported actor (blct.controller.onnx_export.export_onnx): ONNX Runtime's mean equals
+torch's, and the controller on it gives the training-time commands. Skips without the deploy extra;
 without it the export names the install command."""
 
 from __future__ import annotations
@@ -11,13 +11,9 @@ import numpy as np
 import pytest
 import torch
 
-from blct.controller.onboard import (
-    CERTIFIED,
-    Controller,
-    export_onnx,
-    onnx_session,
-    read_checkpoint,
-)
+from blct.controller.actor import read_checkpoint
+from blct.controller.controller import CERTIFIED, Controller
+from blct.controller.onnx_export import export_onnx, onnx_session
 from tests.controller_cases import GO1_ROBUST, make_checkpoint, training_path
 
 
@@ -30,7 +26,8 @@ def ckpt(tmp_path_factory) -> Path:
 def test_onnx_actor_equals_torch(ckpt, tmp_path):
     pytest.importorskip("onnxruntime")
     onnx = pytest.importorskip("onnx")
-    from blct.experiments.train import evaluation_ppo, load_checkpoint
+    from blct.checkpoint import load_checkpoint
+    from blct.experiments.build import evaluation_ppo
 
     blob = load_checkpoint(ckpt)
     ppo = evaluation_ppo({**blob["config"], "device": "cpu"}, blob)

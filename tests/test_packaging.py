@@ -59,11 +59,11 @@ def test_installed_copy_composes_and_resolves_paths_from_the_working_directory(
                           "--target", str(target), str(wheel)], capture_output=True, text=True)
     assert res.returncode == 0, res.stderr[-2000:]
     code = (
-        "import blct, blct.experiments.job, blct.experiments.compare, pathlib;"
+        "import blct, blct.experiments.job, blct.experiments.checkpoints, pathlib;"
         f"assert pathlib.Path(blct.__file__).is_relative_to({str(target)!r}), blct.__file__;"
         "c = blct.experiments.job.compose(['+scenario=left', 'train=smoke']);"
         "assert c['train']['total_steps'] == 1024 and c['scenario']['name'] == 'left';"
-        "print(blct.experiments.compare.ensure_checkpoint('blct', 'left', 'mine.pt',"
+        "print(blct.experiments.checkpoints.ensure_checkpoint('blct', 'left', 'mine.pt',"
         " train_missing=False) if pathlib.Path('mine.pt').exists() else 'ok')"
     )
     (tmp_path / "mine.pt").write_bytes(b"x")

@@ -139,7 +139,7 @@ def test_regression_planner_matches_kinematic_world(left):
 
 
 def test_regression_onboard_controller_matches_kinematic_world(tmp_path):
-    """An untrained policy through blct.controller.onboard (commands at the limits, into walls):
+    """An untrained policy through blct.controller (commands at the limits, into walls):
     the same outcome in both worlds. Its trajectories are not compared: a random policy
     at its limits turns millimetres into decimetres within a few steps."""
     from tests.controller_cases import IDEAL, make_checkpoint

@@ -119,7 +119,7 @@ def test_one_robot_walks_30_s_of_random_commands_without_falling():
 def test_blct_walking_team_reaches_the_goal():
     from pathlib import Path
 
-    from blct.controller.onboard import Controller
+    from blct.controller.controller import Controller
     from blct.scenarios import test_set
 
     run = Path("runs/readme/left-detached")

@@ -124,8 +124,8 @@ def test_table1_runs_learned_methods_in_the_ideal_world(run_dir: Path):
     from blct import scenarios
     from blct.experiments.evaluate import evaluate, policy_controller
     from blct.experiments.methods import run_policy
-    from blct.experiments.robustness import world_params
     from blct.model.locomotion import preset
+    from blct.worlds import world_params
 
     ckpt = run_dir / "checkpoints" / "best.pt"
     layouts = scenarios.test_set("left")[:3]

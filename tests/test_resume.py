@@ -11,9 +11,9 @@ from pathlib import Path
 import pytest
 import yaml
 
+from blct.checkpoint import CheckpointError
 from blct.experiments.job import compose, prepare, run_job, write_config
 from blct.experiments.run_config import ConfigError, overridden_keys, resume_config
-from blct.experiments.train import CheckpointError
 
 LEFT = ["+scenario=left", "train=smoke", "scenario.pool_size=4"]
 

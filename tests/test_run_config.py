@@ -12,8 +12,9 @@ import pytest
 import torch
 import yaml
 
-from bilevel.rl.ppo import PPOConfig
+from bilevel.rl.config import PPOConfig
 from blct.config import SimParams
+from blct.experiments.build import ppo_config
 from blct.experiments.job import compose, legacy_overrides
 from blct.experiments.run_config import (
     LOWER_CONFIGS,
@@ -23,7 +24,7 @@ from blct.experiments.run_config import (
     resolve_device,
     validate,
 )
-from blct.experiments.train import json_safe, ppo_config, write_json
+from blct.experiments.run_eval import json_safe, write_json
 
 CONF = Path(__file__).resolve().parent.parent / "blct" / "conf"
 BASE = ["+scenario=left", "train=smoke"]
@@ -180,14 +181,14 @@ def test_json_has_no_nan(tmp_path: Path):
     (["sim.team.vx_mx=1"], r"sim\.team has no 'vx_mx'.*'vx_max'"),
 ])
 def test_unknown_command_line_keys_name_the_valid_ones(argv: list[str], match: str):
-    from blct.experiments.run_config import unknown_command_line_keys
+    from blct.experiments.job import unknown_command_line_keys
 
     message = unknown_command_line_keys(["+scenario=left", *argv])
     assert message is not None and __import__("re").search(match, message), message
 
 
 def test_known_command_lines_pass_the_key_check():
-    from blct.experiments.run_config import unknown_command_line_keys
+    from blct.experiments.job import unknown_command_line_keys
 
     assert unknown_command_line_keys([
         "+scenario=left", "train=smoke", "lower=nls", "lower.solver.rho=1e6", "seed=0,1",

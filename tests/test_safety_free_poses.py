@@ -34,7 +34,7 @@ import torch
 from bilevel import FAILED, RELAXED, SOLVED, QPLayer
 from blct import scenarios
 from blct.config import SimParams
-from blct.envs.gym_env import _RecordingSim
+from blct.envs.helpers import _RecordingSim
 from blct.lower.qp import (
     DQCTLowerLevel,
     collision_rows,

@@ -16,10 +16,12 @@ import torch
 
 from bilevel import FAILED, QPLayer
 from blct.config import LowerParams, SimParams
-from blct.envs.gym_env import _RecordingSim, make_pool, observation_bounds
+from blct.envs.bounds import observation_bounds
+from blct.envs.helpers import _RecordingSim
+from blct.envs.pools import make_pool
 from blct.lower import robust as robust_lower
 from blct.lower.qp import DQCTLowerLevel, constraint_rows
-from blct.model.geometry import box_box_distance, box_corners, boxes_overlap, cast_rays
+from blct.model.geometry import box_box_distance, box_corners, boxes_overlap
 from blct.model.kinematics import (
     integrate,
     robot_frame_velocities,
@@ -29,6 +31,7 @@ from blct.model.kinematics import (
     team_boxes,
 )
 from blct.model.locomotion import preset
+from blct.model.rays import cast_rays
 from blct.scenarios import SCENARIOS
 from blct.sim.simulator import DQCTSim
 

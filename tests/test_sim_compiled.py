@@ -14,14 +14,15 @@ import dataclasses
 import pytest
 import torch
 
+from bilevel._numba import AVAILABLE
 from blct import scenarios
 from blct.config import SimParams
 from blct.lower.qp import constraint_rows
-from blct.model import kernels
 from blct.model.locomotion import preset
-from blct.sim.simulator import LOCOMOTION_FIELDS, DQCTSim
+from blct.sim.base import LOCOMOTION_FIELDS
+from blct.sim.simulator import DQCTSim
 
-pytestmark = pytest.mark.skipif(not kernels.AVAILABLE, reason="numba not importable")
+pytestmark = pytest.mark.skipif(not AVAILABLE, reason="numba not importable")
 
 
 def _pair(scenario: str, dtype: torch.dtype, params: SimParams, n: int = 64):

@@ -24,16 +24,18 @@ hypothesis = pytest.importorskip("hypothesis")
 from hypothesis import assume, given, note  # noqa: E402
 from hypothesis import strategies as st  # noqa: E402
 
+from bilevel._numba import AVAILABLE  # noqa: E402
 from blct import scenarios  # noqa: E402
 from blct.config import SimParams  # noqa: E402
-from blct.envs.gym_env import _RecordingSim, observation_bounds  # noqa: E402
-from blct.model import kernels  # noqa: E402
+from blct.envs.bounds import observation_bounds  # noqa: E402
+from blct.envs.helpers import _RecordingSim  # noqa: E402
 from blct.model.geometry import box_box_distance  # noqa: E402
 from blct.model.kinematics import robot_frame_velocities  # noqa: E402
 from blct.model.locomotion import N_STEP_PARAMS, preset  # noqa: E402
-from blct.sim.simulator import _CHECKED, _FIELDS, LOCOMOTION_FIELDS, STATE_LIMIT, DQCTSim  # noqa: E402
+from blct.sim.base import _CHECKED, _FIELDS, LOCOMOTION_FIELDS, STATE_LIMIT  # noqa: E402
+from blct.sim.simulator import DQCTSim  # noqa: E402
 
-pytestmark = pytest.mark.skipif(not kernels.AVAILABLE, reason="numba not importable")
+pytestmark = pytest.mark.skipif(not AVAILABLE, reason="numba not importable")
 
 POOL_SIZE = 3
 PARAMS = SimParams(time_limit=1.0, tracking_tau=0.2, tracking_noise=0.05)

@@ -18,14 +18,15 @@ import textwrap
 import pytest
 import torch
 
+from bilevel._numba import AVAILABLE
 from blct import scenarios
 from blct.config import SimParams
-from blct.model import kernels
 from blct.model.locomotion import preset
-from blct.sim.simulator import STATE_LIMIT, DQCTSim
+from blct.sim.base import STATE_LIMIT
+from blct.sim.simulator import DQCTSim
 
 PATHS = [False, pytest.param(True, marks=pytest.mark.skipif(
-    not kernels.AVAILABLE, reason="numba not importable"))]
+    not AVAILABLE, reason="numba not importable"))]
 N = 3
 
 
@@ -97,7 +98,7 @@ def test_index_edited_through_a_numpy_view_is_refused(pool, compiled):
     _assert_usable_after_reset(sim)
 
 
-@pytest.mark.skipif(not kernels.AVAILABLE, reason="numba not importable")
+@pytest.mark.skipif(not AVAILABLE, reason="numba not importable")
 def test_far_out_of_range_index_does_not_crash_the_process():
     """In a subprocess: before the fix this was exit status 139 (SIGSEGV)."""
     code = textwrap.dedent("""
@@ -355,7 +356,7 @@ def test_huge_commands_saturate_like_moderate_ones(pool, dtype):
     direction = torch.tensor([[0.0, 1.0, 1.0, 0.0, 0.0], [1.0, 1.0, 1.0, 1.0, 1.0],
                               [0.0, -1.0, 1.0, 0.0, 0.0]], dtype=dtype)
     results = []
-    for compiled in (False, True) if kernels.AVAILABLE else (False,):
+    for compiled in (False, True) if AVAILABLE else (False,):
         for scale in (big, 100.0):
             sim = _sim(pool, compiled, dtype=dtype)
             sim.reset(seed=0)
@@ -385,8 +386,8 @@ def _load_pose(sim, pose, index=0):
 @pytest.mark.parametrize("compiled", PATHS)
 def test_far_pose_observation_stays_within_its_declared_bounds(pool, compiled):
     """tests/test_sim_fuzz.py: 504 m from the map the goal vector / 5 was −100.2, outside
-    blct.envs.gym_env.observation_bounds (±100). It saturates now, keeping its direction."""
-    from blct.envs.gym_env import observation_bounds
+    blct.envs.bounds.observation_bounds (±100). It saturates now, keeping its direction."""
+    from blct.envs.bounds import observation_bounds
 
     sim = _sim(pool, compiled, n=1, dtype=torch.float64)
     low, high = (torch.as_tensor(b, dtype=torch.float64) for b in observation_bounds(sim))

@@ -11,16 +11,17 @@ import numpy as np
 import pytest
 import torch
 
+from bilevel._numba import AVAILABLE
 from blct import scenarios
 from blct.config import SimParams
 from blct.lower.qp import collision_rows, constraint_rows
-from blct.model import kernels
-from blct.model.geometry import any_overlap, box_rays, cast_rays
+from blct.model.geometry import any_overlap
 from blct.model.kinematics import team_boxes
+from blct.model.rays import box_rays, cast_rays
 from blct.sim.simulator import DQCTSim
 from tests.test_safety_free_poses import make_pool, sample_free_poses
 
-pytestmark = pytest.mark.skipif(not kernels.AVAILABLE, reason="numba not importable")
+pytestmark = pytest.mark.skipif(not AVAILABLE, reason="numba not importable")
 
 
 def _states(scenario: str, dtype: torch.dtype, steps: int = 25, n: int = 96):

@@ -32,8 +32,8 @@ from bilevel import (  # noqa: E402
     QPLayer,
 )
 from blct.config import LowerParams, SimParams  # noqa: E402
-from blct.envs.gym_env import make_pool  # noqa: E402
-from blct.experiments.train import build_lower  # noqa: E402
+from blct.envs.pools import make_pool  # noqa: E402
+from blct.experiments.build import build_lower  # noqa: E402
 from blct.lower.nls import DQCTNLSLowerLevel, next_pose_distances  # noqa: E402
 from blct.lower.qp import DQCTLowerLevel, constraint_rows  # noqa: E402
 from blct.model.geometry import box_box_distance  # noqa: E402

@@ -4,8 +4,9 @@
 >>> result, plans = evaluate_planner(AStarPlanner(), "left")  # doctest: +SKIP
 """
 
-from blct.baselines.astar import AStarConfig, AStarPlanner, Lattice
+from blct.baselines.astar import AStarConfig, AStarPlanner
 from blct.baselines.footprint import CollisionChecker
+from blct.baselines.lattice import Lattice
 from blct.baselines.paths import PlanResult
 from blct.baselines.rrtstar import RRTStarConfig, RRTStarPlanner, ompl_available
 from blct.baselines.tracking import PathTracker, PlannedController, evaluate_planner, pose_from_obs

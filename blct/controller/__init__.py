@@ -19,7 +19,7 @@ from blct.controller.evaluation import (
     evaluate_controller,
     onboard_evaluation,
 )
-from blct.controller.kernels import N_VELOCITY_ROWS, decide_batch, prepare_batch, project_batch
+from blct.controller.kernels import decide_batch, prepare_batch, project_batch
 from blct.controller.maps import MapArrays, layout_from_walls, map_arrays, ray_directions
 from blct.controller.onnx_export import DEPLOY_INSTALL, export_onnx, onnx_session
 
@@ -29,7 +29,6 @@ __all__ = [
     "CERTIFIED",
     "STOPPED",
     "SOLVER",
-    "N_VELOCITY_ROWS",
     "DEPLOY_INSTALL",
     "ControllerError",
     "decide_batch",
@@ -51,21 +50,3 @@ __all__ = [
     "export_onnx",
     "onnx_session",
 ]
-
-# private helpers of the former single module, importable from here as before (old code and
-# tests import them; not part of the API)
-from blct.controller.onboard import (  # noqa: E402, F401
-    _F_POLICY_SCALE,
-    _F_SIZE,
-    _check_lower_supported,
-    _checkpoint_path,
-    _drop_stale_cache,
-    _f32,
-    _layer,
-    _mlp,
-    _prepare,
-    _project,
-    _require_onnx,
-    _robust_rows,
-    _rows,
-)

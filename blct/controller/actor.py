@@ -10,6 +10,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from blct.checkpoint import load_checkpoint
 from blct.controller.errors import ControllerError
 
 
@@ -60,9 +61,7 @@ def _checkpoint_path(path: str | Path) -> Path:
 
 def read_checkpoint(path: str | Path) -> tuple[dict[str, Any], Actor, dict[str, Any] | None]:
     """``(config, actor, obs_rms)`` of a checkpoint (a run folder: its ``best.pt``, else
-    ``last.pt``), validated by :func:`blct.experiments.train.load_checkpoint`."""
-    from blct.experiments.train import load_checkpoint
-
+    ``last.pt``), validated by :func:`blct.checkpoint.load_checkpoint`."""
     blob = load_checkpoint(_checkpoint_path(path))
     return blob["config"], actor_from_state(blob["ppo"]["policy"], str(path)), blob["ppo"].get(
         "obs_rms")

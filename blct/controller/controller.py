@@ -14,7 +14,7 @@ the same for ``B`` teams at once, each on one of the maps of :meth:`Controller.s
 
 One decision is what evaluation does (the deterministic policy), with nothing else: the
 observation and the lower level's constraint rows are written in place by the
-simulator's compiled kernels (:func:`blct.sim.step_kernels._observe_context_range`), the
+simulator's compiled kernels (:func:`blct.sim.world_kernels._observe_context_range`), the
 robust lower level's adjustment (lag prediction, tube) applied with the run's stored
 locomotion preset, the observation normalised with the checkpoint's statistics, the
 actor's mean computed (no critic, no distribution, no autograd), and the QP solved by the
@@ -56,7 +56,8 @@ from typing import Any
 import numpy as np
 import torch
 
-from bilevel.qp.native import CERTIFY_TOL, NativeOptions
+from bilevel.qp.certify import CERTIFY_TOL
+from bilevel.qp.options import NativeOptions
 from blct.config import SimParams
 from blct.controller.actor import Actor, read_checkpoint
 from blct.controller.errors import ControllerError
@@ -94,8 +95,10 @@ from blct.controller.kernels import (
 from blct.controller.maps import MapArrays, layout_from_walls, map_arrays, ray_directions
 from blct.controller.onnx_export import export_onnx, onnx_session
 from blct.lower import robust as robust_lower
+from blct.lower.modes import lower_context, policy_mode
 from blct.lower.qp import check_reach, objective_matrix
 from blct.sim import observation as obs_layout
+from blct.worlds import sim_params, world_params
 
 BACKENDS = ("numpy", "onnx", "torch")
 FALLBACKS = ("stop", "solver")
@@ -197,10 +200,7 @@ class Controller:
         locomotion preset, robust lower level) and observation normaliser. ``world`` (a
         locomotion preset name or ``LocomotionParams``) replaces the stored world, so the
         robust lower level predicts that world's lag
-        (:func:`blct.experiments.robustness.world_params`); the policy is unchanged."""
-        from blct.experiments.robustness import world_params
-        from blct.experiments.train import lower_context, policy_mode, sim_params
-
+        (:func:`blct.worlds.world_params`); the policy is unchanged."""
         cfg, actor, obs_rms = read_checkpoint(run_or_checkpoint)
         if lower_context(cfg["lower"]) != "qp":
             raise ControllerError(f"{run_or_checkpoint}: lower={cfg['lower']['name']} (the "
@@ -379,7 +379,7 @@ def _check_lower_supported(params: SimParams) -> None:
     if extra:
         raise ControllerError(
             f"sim.lower.{extra[0]}={getattr(params.lower, extra[0])!r} is not implemented by "
-            f"blct.controller.onboard (it implements {', '.join(SUPPORTED_LOWER)}); evaluate this "
+            f"blct.controller (it implements {', '.join(SUPPORTED_LOWER)}); evaluate this "
             "run with the PPO policy (blct.experiments.evaluate.policy_controller)")
 
 

@@ -15,6 +15,8 @@ from blct.config import SimParams
 from blct.controller.actor import Actor, actor_from_state
 from blct.controller.controller import Controller, _check_lower_supported
 from blct.controller.errors import ControllerError
+from blct.lower.modes import lower_context, policy_mode
+from blct.worlds import sim_params
 
 
 class EvaluateController:
@@ -82,8 +84,6 @@ def onboard_evaluation(ppo: Any, cfg: dict[str, Any], fallback: str = "solver"
     does not implement the run's lower level (the NLS lower level, the braking cap): those
     runs are evaluated through the PPO policy
     (:func:`blct.experiments.evaluate.policy_controller`)."""
-    from blct.experiments.train import lower_context, policy_mode, sim_params
-
     params = sim_params(cfg)
     if lower_context(cfg["lower"]) != "qp":
         return None

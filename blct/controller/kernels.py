@@ -20,13 +20,10 @@ import numpy as np
 
 from bilevel._numba import njit
 from bilevel.qp import active_set
-from blct.lower import robust as robust_lower
-from blct.lower.qp import FAR, H_CAP
+from blct.lower.rows import FAR, H_CAP, N_VELOCITY_ROWS
 from blct.model.box_kernels import FAST
 from blct.model.kernel_cache import drop_stale_cache
 from blct.sim.world_kernels import _observe_context_range
-
-N_VELOCITY_ROWS = robust_lower.N_VELOCITY_ROWS
 
 # Layout of the float parameter vector ``fp`` of the kernels (offsets).
 _F_HALF_LINK, _F_HALF_PAYLOAD, _F_HALF_ROBOT, _F_ACTION_SCALE = 0, 1, 3, 5

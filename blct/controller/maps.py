@@ -18,7 +18,7 @@ from blct.controller.errors import ControllerError
 
 @dataclass
 class MapArrays:
-    """One or more maps as the kernels read them (:class:`blct.sim.step_kernels.CompiledWorld`'s
+    """One or more maps as the kernels read them (:class:`blct.sim.compiled_world.CompiledWorld`'s
     arrays): wall frames and corners, masks, goals, geodesic grids."""
 
     frames: np.ndarray
@@ -62,7 +62,7 @@ def layout_from_walls(walls: Any, goal: Any, start: Any | None = None) -> Any:
 
 def map_arrays(layouts: Sequence[Any], params: SimParams, max_walls: int = 8) -> MapArrays:
     """The kernels' arrays of ``layouts``, built exactly as the simulator builds them
-    (float32 pool, padding columns trimmed, :class:`~blct.sim.step_kernels.CompiledWorld`)."""
+    (float32 pool, padding columns trimmed, :class:`~blct.sim.compiled_world.CompiledWorld`)."""
     from blct import scenarios
     from blct.sim.compiled_world import CompiledWorld
     from blct.sim.simulator import _trim_wall_padding

@@ -52,7 +52,7 @@ def export_onnx(actor: Actor | str | Path, path: str | Path | None = None) -> by
         [helper.make_tensor_value_info("obs", TensorProto.FLOAT, ["batch", D])],
         [helper.make_tensor_value_info("mean", TensorProto.FLOAT, ["batch", 5])], inits)
     model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)],
-                              producer_name="blct.controller.onboard")
+                              producer_name="blct.controller")
     model.ir_version = 8
     onnx.checker.check_model(model)
     data = model.SerializeToString()

@@ -1,7 +1,40 @@
-"""gymnasium environments over the batched simulator: the single env (:mod:`.single`), the
-native vector env (:mod:`.vector`), the projector that runs the lower level outside the
-simulator (:mod:`.projector`), observation bounds (:mod:`.bounds`) and the cached instance
-pools (:mod:`.pools`). :mod:`.gym_env` keeps the names of the former single module.
+"""Gymnasium adapters over :class:`~blct.sim.simulator.DQCTSim`: a single env and a native vector
+env.
+
+Both take the *desired* team command ``y`` in normalised units, ``Box(-1, 1, (5,))``, scaled
+by ``sim.action_scale`` = ``(v_x,max, v_y,max, ω_p,max, ω_max, ω_max)``. With
+``lower_level=True`` (the default) the environment projects it through the DQCT lower level
+(:class:`~blct.lower.qp.DQCTLowerLevel` solved by ``QPLayer("native", "detached")``)
+before stepping: the QP is part of the environment, so a plain gym agent gets the safe
+environment. Should the solver flag an instance ``FAILED`` (untrusted point) the team
+stops (``z = 0``, feasible whenever the clearance is at least ``d_safe``). With
+``lower_level=False`` the command is only saturated to the robots' velocity limits by the
+simulator (the plain-RL baseline).
+
+* :class:`DQCTEnv` — one environment, numpy in and out. ``reset(seed=s)`` seeds the env's
+  ``np_random``, from which the instance draw (and any tracking noise) is seeded: the same
+  seed gives the same episode. ``reset(options={"instance": k})`` runs pool instance ``k``.
+  Time-limit truncation is done by the simulator (and, registered with
+  ``max_episode_steps``, also by gymnasium's ``TimeLimit`` at the same step).
+* :class:`DQCTVectorEnv` — ``num_envs`` environments in one batched simulator (no Python
+  loop over environments), ``AutoresetMode.SAME_STEP`` with ``infos["final_obs"]``.
+
+Both are registered as ``"blct/DQCT-v0"`` when :mod:`blct` is imported::
+
+    import gymnasium as gym, blct
+    env = gym.make("blct/DQCT-v0", scenario="right", render_mode="rgb_array")
+    vec = gym.make_vec("blct/DQCT-v0", num_envs=256, vectorization_mode="vector_entry_point")
+
+A different time limit needs ``max_episode_steps`` too (``gym.make(...,
+max_episode_steps=600, params={"time_limit": 60.0})``), or gymnasium's ``TimeLimit`` cuts
+episodes at the registered 300 steps; the vector env checks that the two agree.
+
+Observation bounds are finite (tight where the quantity is bounded: unit vectors, ranges,
+commands) so gymnasium's checker has nothing to warn about; see :func:`observation_bounds`.
+
+The parts: :mod:`.single` (the single env), :mod:`.vector` (the native vector env),
+:mod:`.projector` (the lower level run outside the simulator), :mod:`.bounds` (observation
+bounds), :mod:`.pools` (the cached instance pools, parameters) and :mod:`.helpers`.
 """
 
 from blct import ENV_ID
@@ -21,8 +54,3 @@ __all__ = [
     "observation_bounds",
     "sim_params",
 ]
-
-# private helpers of the former single module, importable from here as before (old code and
-# tests import them; not part of the API)
-from blct.envs.helpers import _check_actions, _fps, _RecordingSim, _seed_int  # noqa: E402, F401
-from blct.envs.pools import _cached_pool  # noqa: E402, F401

@@ -1,5 +1,5 @@
 """The single gym environment over the batched simulator (one environment, numpy in and
-out); see :mod:`blct.envs.gym_env`."""
+out); see :mod:`blct.envs`."""
 
 from __future__ import annotations
 

@@ -1,5 +1,5 @@
 """The native vector gym environment: ``num_envs`` environments in one batched simulator
-(no Python loop over environments); see :mod:`blct.envs.gym_env`."""
+(no Python loop over environments); see :mod:`blct.envs`."""
 
 from __future__ import annotations
 

@@ -1,5 +1,6 @@
-"""A run's objects from its resolved config: seeding, simulator parameters, the lower
-level and policy, the PPO configuration, the training / validation / evaluation maps."""
+"""A run's objects from its resolved config: seeding, the lower level and policy, the PPO
+configuration, the training / validation / evaluation maps, and the PPO that holds a
+checkpoint's policy for evaluation."""
 
 from __future__ import annotations
 
@@ -12,19 +13,21 @@ import torch
 from bilevel import BilevelPolicy, NLSLayer, QPLayer
 from bilevel.nls.theseus_layer import Gradient as NLSGradient
 from bilevel.qp.layer import Gradient as QPGradient
-from bilevel.rl.policy import Mode
-from bilevel.rl.ppo import PPOConfig
+from bilevel.rl.config import PPOConfig
+from bilevel.rl.ppo import PPO
 from blct import scenarios
+from blct.checkpoint import restore
 from blct.config import SimParams
 from blct.experiments.run_config import PPO_TRAIN_FIELDS
+from blct.lower.modes import lower_context, policy_mode
 from blct.lower.qp import DQCTLowerLevel
 from blct.sim.simulator import DQCTSim
+from blct.worlds import sim_params
 
-__all__ = ["LOWER_MODES", "VALIDATION_SEED", "seed_everything", "sim_params", "policy_mode",
-           "lower_context", "build_lower", "build_policy", "ppo_config", "make_training_sim",
-           "training_pool", "validation_set", "make_eval_sim"]
+__all__ = ["VALIDATION_SEED", "seed_everything", "build_lower", "build_policy", "ppo_config",
+           "make_training_sim", "training_pool", "validation_set", "make_eval_sim",
+           "evaluation_ppo"]
 
-LOWER_MODES = ("detached", "straight_through", "implicit")
 VALIDATION_SEED = 1_000_003  # training-pool seeds are the run seeds (small integers)
 
 
@@ -34,28 +37,6 @@ def seed_everything(seed: int) -> None:
     random.seed(seed)
     np.random.seed(seed % 2**32)  # noqa: NPY002 - third-party code may draw from it
     torch.manual_seed(seed)
-
-
-def sim_params(cfg: dict[str, Any]) -> SimParams:
-    return SimParams.from_dict(cfg.get("sim") or {})
-
-
-def policy_mode(lower: dict[str, Any]) -> Mode:
-    """The :class:`BilevelPolicy` mode a ``lower`` config asks for (validated)."""
-    if lower["name"] == "none":
-        return "none"
-    gradient = lower["gradient"]
-    if gradient not in LOWER_MODES:
-        raise ValueError(
-            f"lower.gradient={gradient!r} is not valid; choose one of {LOWER_MODES} "
-            "(or lower=none for the plain-RL baseline)"
-        )
-    return cast(Mode, gradient)  # one of LOWER_MODES, checked above
-
-
-def lower_context(lower: dict[str, Any]) -> str:
-    """The simulator context (``DQCTSim(context=...)``) a ``lower`` config needs."""
-    return "nls" if lower["name"] == "nls" else "qp"
 
 
 def build_lower(lower: dict[str, Any], params: SimParams, device: Any = "cpu") -> tuple[Any, Any]:
@@ -129,3 +110,14 @@ def make_eval_sim(cfg: dict[str, Any], n: int, context: str | None = None) -> DQ
     return DQCTSim(scenarios.stack(layouts), n, sim_params(cfg), fixed_assignment=True,
                    device=cfg.get("device", "cpu"),
                    context=context or lower_context(cfg["lower"]))
+
+
+def evaluation_ppo(cfg: dict[str, Any], blob: dict[str, Any]) -> PPO:
+    """A PPO shell holding a checkpoint's policy and normaliser, for evaluation."""
+    saved = blob["config"]
+    cfg = {**cfg, "lower": saved["lower"], "train": saved["train"]}
+    sim = make_eval_sim(cfg, 1)
+    ppo = PPO(build_policy(cfg, sim), sim, ppo_config(cfg))
+    # the training simulator's state (its num_envs) has no meaning for evaluation
+    restore(ppo, {**blob, "ppo": {**blob["ppo"], "env": None}}, cfg)
+    return ppo

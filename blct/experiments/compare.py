@@ -23,7 +23,7 @@ Planning time is :func:`blct.experiments.evaluate.evaluate`'s convention on **on
 actions, summed per episode, plus, for the planners, the up-front planning query. Table
 I's column is measured at **batch one** (each instance evaluated alone, as one team runs
 it and the paper measured it; :func:`planning_time_alone`), the learned methods through
-the onboard controller (:mod:`blct.controller.onboard`, the same commands as the training-time
+the onboard controller (:mod:`blct.controller`, the same commands as the training-time
 path; its ``fallback="solver"`` for the rare uncertified solves) — when ``alone`` is on;
 the batched convention (one batched call per step over the active instances, charged
 equally to them) is beside it in the timing table.
@@ -36,7 +36,7 @@ than the baseline's) replace it wherever the file has the instance.
 Modules: :mod:`~blct.experiments.paper` (the paper's numbers), :mod:`~blct.experiments.tables`,
 :mod:`~blct.experiments.plots`, :mod:`~blct.experiments.solvability`,
 :mod:`~blct.experiments.checkpoints`, :mod:`~blct.experiments.methods` (running each
-method); this one orchestrates them and re-exports their names.
+method); this one orchestrates them.
 """
 
 from __future__ import annotations
@@ -56,89 +56,40 @@ import torch
 from blct import scenarios
 from blct.baselines import AStarConfig, RRTStarConfig
 from blct.config import SimParams
-from blct.experiments.checkpoints import (  # noqa: F401  (re-exported)
+from blct.experiments.checkpoints import (
     _print,
     ensure_checkpoint,
-    parse_checkpoint_items,
-    train_overrides,
 )
 from blct.experiments.evaluate import EvalResult, evaluate, policy_controller
-from blct.experiments.methods import (  # noqa: F401  (re-exported)
-    _policy,
-    make_planner,
+from blct.experiments.methods import (
     planning_time_alone,
     run_planner,
     run_policy,
     tracking_controller,
 )
-from blct.experiments.paper import (  # noqa: F401  (re-exported)
+from blct.experiments.paper import (
     DEFAULT_CHECKPOINTS,
     LABELS,
     METHODS,
-    METRICS,
-    MODE_OF,
     PAPER_TABLE_I,
     SCENARIO_ORDER,
-    SHORT,
-    TRAIN_OVERRIDES,
-    Results,
-    _methods,
     _order,
-    _paper,
-    _scenarios,
 )
 from blct.experiments.plots import box_plots
-from blct.experiments.solvability import (  # noqa: F401  (re-exported)
-    DEFAULT_ASTAR,
-    SOLVABILITY_JSON,
-    VERIFY_CONFIG,
+from blct.experiments.solvability import (
     load_solvability,
     solvable_tags,
-    verify_solvability,
-    write_solvability,
 )
-from blct.experiments.tables import (  # noqa: F401  (re-exported)
-    _cell,
-    _fmt,
-    _num,
+from blct.experiments.tables import (
     csv_table,
     latex_table,
     markdown_table,
     method_metrics,
     success_markdown,
-    table_rows,
     timing_markdown,
 )
 
-__all__ = [
-    "METHODS",
-    "LABELS",
-    "SCENARIO_ORDER",
-    "METRICS",
-    "PAPER_TABLE_I",
-    "DEFAULT_CHECKPOINTS",
-    "VERIFY_CONFIG",
-    "method_metrics",
-    "table_rows",
-    "markdown_table",
-    "success_markdown",
-    "timing_markdown",
-    "planning_time_alone",
-    "latex_table",
-    "csv_table",
-    "box_plots",
-    "load_solvability",
-    "solvable_tags",
-    "verify_solvability",
-    "write_solvability",
-    "ensure_checkpoint",
-    "train_overrides",
-    "parse_checkpoint_items",
-    "run_planner",
-    "run_policy",
-    "episode_gif",
-    "run_comparison",
-]
+__all__ = ["episode_gif", "run_comparison"]
 
 
 def episode_gif(controller: Any, layout: scenarios.Layout, path: str | Path,
@@ -303,14 +254,14 @@ def run_comparison(
         "# Table I: ours (paper)\n\nSuccess over all instances; planning, execution and "
         "length over successful instances. Planning time per episode on one thread"
         + (", each instance alone (batch one; RL and BLCT through the onboard controller, "
-           "blct.controller.onboard)" if alone else " (batched)") + ".\n\n"
+           "blct.controller)" if alone else " (batched)") + ".\n\n"
         + markdown_table(results, scen) + "\n## Success over all and over solvable instances"
         "\n\n" + success_markdown(results, scen)
         + "\n## Planning time per episode (s): batched (Table I) and each instance alone\n\n"
         "*Batched*: evaluate's convention, one batched controller call per step over the "
         "active instances, its time shared among them. *Alone*: each instance evaluated on "
         "its own, as one team would run it (planners: query + tracking; RL and BLCT: the "
-        "onboard controller, blct.controller.onboard).\n\n"
+        "onboard controller, blct.controller).\n\n"
         + (timing_markdown(batched, batch1, scen) if alone else "(not measured)\n"))
     (out / "table1.csv").write_text(csv_table(results, scen))
     (out / "table1.tex").write_text(latex_table(results, scen))

@@ -2,7 +2,7 @@
 
 A *controller* is any callable ``(obs, context) -> action`` on a batch; the learned
 policies are wrapped by :func:`policy_controller`. A controller that acts on what the
-robots measure instead (:func:`blct.controller.onboard.evaluate_controller`, the onboard
+robots measure instead (:func:`blct.controller.evaluation.evaluate_controller`, the onboard
 controller) offers ``start(layouts)`` (the maps, before the first step), ``measure(sim)``
 (the measured state: poses, lag states, last commands, maps; not timed) and
 ``decide(measured) -> action`` (timed). Planning time is the wall time the

@@ -2,7 +2,7 @@
 
 :func:`write_episode_gif` takes a :class:`~blct.sim.simulator.DQCTSim` (the episode is
 :func:`blct.experiments.evaluate.rollout` with ``record=True``, the same loop that
-produces Table I's numbers) or a Gymnasium :class:`blct.envs.gym_env.DQCTEnv` (the
+produces Table I's numbers) or a Gymnasium :class:`blct.envs.single.DQCTEnv` (the
 episode is the env's own ``reset``/``step``, wrappers included, drawn with its
 ``render_rgb``). :mod:`blct.viz.render` only draws recorded states.
 """
@@ -36,12 +36,12 @@ def write_episode_gif(
 ) -> dict[str, Any]:
     """Run one episode with ``controller`` and write it as a GIF.
 
-    ``env_or_sim`` is either a :class:`blct.envs.gym_env.DQCTEnv` (possibly wrapped; then
+    ``env_or_sim`` is either a :class:`blct.envs.single.DQCTEnv` (possibly wrapped; then
     ``controller(obs: np.ndarray) -> action`` in the env's normalised action space) or a
     :class:`~blct.sim.simulator.DQCTSim` (then ``controller(obs: Tensor (N, d), context) ->
     Tensor (N, 5)``, a batched command as in :mod:`blct.experiments.evaluate`; environment
     ``env_index`` is recorded and the simulator is reset first, with ``seed``; a controller
-    that acts on the measured state, :class:`blct.controller.onboard.EvaluateController`,
+    that acts on the measured state, :class:`blct.controller.evaluation.EvaluateController`,
     needs the simulator's ``layouts``, as in :func:`blct.experiments.evaluate.evaluate`).
     The episode ends when it terminates or is truncated, or after ``max_steps``. The last
     frame shows the terminal state. Returns ``{"path", "frames", "steps", "metrics"}``

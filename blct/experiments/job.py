@@ -10,23 +10,18 @@ without a command line.
 from __future__ import annotations
 
 import json
-from collections.abc import Sequence
+from collections.abc import Iterable, Mapping, Sequence
 from pathlib import Path
 from typing import Any, cast
 
 import yaml
 
+from blct.checkpoint import CheckpointError, load_checkpoint
+from blct.experiments.build import build_lower, evaluation_ppo
 from blct.experiments.run_config import ConfigError, overridden_keys, resume_config, validate
-from blct.experiments.train import (
-    CheckpointError,
-    build_lower,
-    evaluation_ppo,
-    json_safe,
-    load_checkpoint,
-    run_evaluation,
-    sim_params,
-    train,
-)
+from blct.experiments.run_eval import json_safe, run_evaluation
+from blct.experiments.train import train
+from blct.worlds import sim_params
 
 CONFIG_MODULE = "blct.conf"
 
@@ -42,6 +37,38 @@ def compose(overrides: Sequence[str] = ()) -> dict[str, Any]:
     plain = cast(dict[str, Any], OmegaConf.to_container(cfg, resolve=True))  # a mapping config
     plain.pop("hydra", None)
     return plain
+
+
+def unknown_command_line_keys(argv: Iterable[str]) -> str | None:
+    """The error for the first ``key=value`` override of a command line that names no
+    existing key (valid keys of its section listed), or ``None``.
+
+    Hydra refuses such an override itself ("Could not override 'lower.gradiant'") but
+    names neither the valid keys nor the section; ``examples/dqct.py`` asks this first.
+    Config-group selections (``+scenario=left``, ``lower=nls``) are composed, so the
+    keys of the chosen group options are the valid ones; ``+``/``~`` overrides, Hydra's
+    own keys and flags are left to Hydra and :func:`validate`.
+    """
+    items = [a for a in argv if "=" in a and not a.startswith("-")]
+    groups = ("scenario", "lower", "train", "sim", "locomotion")
+    selections = [a for a in items if a.split("=", 1)[0].lstrip("+") in groups]
+    try:
+        cfg: Any = compose(selections)
+    except Exception:  # noqa: BLE001 - a bad selection is Hydra's to report
+        return None
+    for item in items:
+        key = item.split("=", 1)[0]
+        if item in selections or key.startswith(("+", "~", "hydra")) or "/" in key:
+            continue
+        node, path = cfg, list[str]()
+        for part in key.split("."):
+            if not isinstance(node, Mapping) or part not in node:
+                where = ".".join(path) or "top-level"
+                valid = sorted(node) if isinstance(node, Mapping) else []
+                return (f"unknown key {key!r}: {where} has no {part!r}; valid: {valid} "
+                        f"(add a leading + only to append a new key)")
+            node, path = node[part], [*path, part]
+    return None
 
 
 #: The plain tracking model's keys (lag and white noise, DESIGN §7).
@@ -126,7 +153,7 @@ def run_job(cfg: dict[str, Any], run_dir: Path, overrides: Sequence[str] = ()) -
     """Validate ``cfg``, then train (or resume, or load for ``mode=eval``) and evaluate.
 
     Raises :class:`~blct.experiments.run_config.ConfigError` for a bad value and
-    :class:`~blct.experiments.train.CheckpointError` for an unusable checkpoint, both before
+    :class:`~blct.checkpoint.CheckpointError` for an unusable checkpoint, both before
     anything is
     written. Returns ``{"run_dir": ..., "eval": summary or None}``.
     """

@@ -7,7 +7,7 @@ planners plan every instance once, here, and ``make()`` restarts their tracker),
 sweep and Table I alike, so every method is run the same way in every world.
 
 ``onboard=True`` gives the learned methods as the onboard controller
-(:func:`blct.controller.onboard.evaluate_controller`, ``fallback="solver"``: the same commands as
+(:func:`blct.controller.evaluation.evaluate_controller`, ``fallback="solver"``: the same commands as
 the training-time path, decided from the measured state): how the MuJoCo worlds
 (:mod:`blct.physics`) run them, since they have no simulator state to observe.
 """
@@ -32,9 +32,13 @@ from blct.baselines import (
     pose_from_obs,
 )
 from blct.baselines.paths import PlanResult
+from blct.checkpoint import load_checkpoint
 from blct.config import SimParams
+from blct.experiments.build import evaluation_ppo
 from blct.experiments.evaluate import Controller, EvalResult, evaluate, policy_controller
 from blct.experiments.paper import LABELS
+from blct.lower.modes import policy_mode
+from blct.worlds import sim_params, world_params
 
 METHODS = ("astar", "rrtstar", "rl", "blct")
 LEARNED = ("rl", "blct")
@@ -49,7 +53,7 @@ def method_factory(method: str, scenario: str, layouts: Sequence[scenarios.Layou
     """``(make_controller, info)`` of ``method`` on ``layouts`` (see the module docstring).
 
     Learned methods need ``checkpoint`` (a ``.pt`` of the right mode and scenario);
-    ``onboard`` runs them through :mod:`blct.controller.onboard` instead of the PPO policy,
+    ``onboard`` runs them through :mod:`blct.controller` instead of the PPO policy,
     its robust lower level predicting ``lower_world``'s lag (a locomotion preset; default
     the checkpoint's own world; ``info["lower_world"]``). Planners ignore ``lower_world``."""
     if lower_world is not None and not onboard:
@@ -108,8 +112,6 @@ def run_planner(method: str, scenario: str, instances: Sequence[scenarios.Layout
 
 
 def _policy(method: str, scenario: str, checkpoint: str | Path):
-    from blct.experiments.train import evaluation_ppo, load_checkpoint, policy_mode, sim_params
-
     blob = load_checkpoint(checkpoint)
     saved = blob["config"]
     mode = policy_mode(saved["lower"])
@@ -129,8 +131,6 @@ def run_policy(method: str, scenario: str, checkpoint: str | Path,
     name or ``LocomotionParams``; default the ideal world, where Table I runs the planners
     too); returns result, PPO and the params it ran under. The checkpoint's own training
     world (since 2026-12-20 the randomised ``go1``) is not where Table I compares."""
-    from blct.experiments.robustness import world_params
-
     ppo, trained, _ = _policy(method, scenario, checkpoint)
     params = world_params(trained, world)
     evaluate(policy_controller(ppo), scenario, params, instances=list(instances[:1]))  # warm-up

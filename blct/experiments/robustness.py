@@ -24,31 +24,9 @@ import numpy as np
 from blct import scenarios
 from blct.config import SimParams
 from blct.experiments.evaluate import Controller, EvalResult, evaluate
+from blct.worlds import World, is_ideal, world_name, world_params
 
-World = Any  # a preset name (str) or a blct.model.locomotion.LocomotionParams
 SUBSETS = ("wide", "reconfigure", "narrow")
-
-
-def world_name(world: World) -> str:
-    return world if isinstance(world, str) else "custom"
-
-
-def world_params(params: SimParams, world: World) -> SimParams:
-    """``params`` with its locomotion replaced by ``world`` (and the plain tracking lag /
-    noise of ``sim.tracking_*`` cleared: the world defines the whole locomotion)."""
-    from blct.model.locomotion import LocomotionParams, preset
-
-    loco = preset(world) if isinstance(world, str) else world
-    if not isinstance(loco, LocomotionParams):
-        raise TypeError(f"a world is a preset name or a LocomotionParams, got {world!r}")
-    return dataclasses.replace(params, tracking_tau=0.0, tracking_noise=0.0, locomotion=loco)
-
-
-def is_ideal(world: World) -> bool:
-    from blct.model.locomotion import preset
-
-    loco = preset(world) if isinstance(world, str) else world
-    return loco == preset("ideal")
 
 
 def subset_tags(layouts: Sequence[scenarios.Layout]) -> list[str]:
@@ -123,7 +101,8 @@ def evaluate_world(
     layouts = list(instances) if instances is not None else scenarios.test_set(scenario)
     run_seeds = [0] if is_ideal(world) else list(seeds)
     p = world_params(params, world)
-    # a factory that takes the world (blct.controller.onboard.OnboardEvaluation) gets its parameters
+    # a factory that takes the world (blct.controller.evaluation.OnboardEvaluation) gets its
+    # parameters
     make = ((lambda: make_controller(p)) if getattr(make_controller, "takes_world", False)
             else make_controller)
     results = [evaluate(make(), scenario, p, instances=layouts, device=device,

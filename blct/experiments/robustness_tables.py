@@ -123,7 +123,7 @@ def write_all(results: Mapping[str, Any], out: str | Path, taus: Sequence[float]
               sigmas: Sequence[float], grids: Sequence[str], presets: Sequence[str],
               meta: Mapping[str, Any]) -> None:
     """Every table, heat map and JSON of a sweep into ``out``."""
-    from blct.experiments.train import json_safe
+    from blct.experiments.run_eval import json_safe
 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)

@@ -19,7 +19,7 @@ from typing import Any
 
 import torch
 
-from bilevel.rl.ppo import PPOConfig
+from bilevel.rl.config import PPOConfig
 from blct import scenarios
 from blct.config import SimParams
 
@@ -328,38 +328,3 @@ def resume_config(saved: Mapping[str, Any], asked: Mapping[str, Any],
             "overrides (the run's own values are used) or add resume_force=true"
         )
     return out
-
-
-# ---------------------------------------------------------------------- command line
-def unknown_command_line_keys(argv: Iterable[str]) -> str | None:
-    """The error for the first ``key=value`` override of a command line that names no
-    existing key (valid keys of its section listed), or ``None``.
-
-    Hydra refuses such an override itself ("Could not override 'lower.gradiant'") but
-    names neither the valid keys nor the section; ``examples/dqct.py`` asks this first.
-    Config-group selections (``+scenario=left``, ``lower=nls``) are composed, so the
-    keys of the chosen group options are the valid ones; ``+``/``~`` overrides, Hydra's
-    own keys and flags are left to Hydra and :func:`validate`.
-    """
-    from blct.experiments.job import compose
-
-    items = [a for a in argv if "=" in a and not a.startswith("-")]
-    groups = ("scenario", "lower", "train", "sim", "locomotion")
-    selections = [a for a in items if a.split("=", 1)[0].lstrip("+") in groups]
-    try:
-        cfg: Any = compose(selections)
-    except Exception:  # noqa: BLE001 - a bad selection is Hydra's to report
-        return None
-    for item in items:
-        key = item.split("=", 1)[0]
-        if item in selections or key.startswith(("+", "~", "hydra")) or "/" in key:
-            continue
-        node, path = cfg, list[str]()
-        for part in key.split("."):
-            if not isinstance(node, Mapping) or part not in node:
-                where = ".".join(path) or "top-level"
-                valid = sorted(node) if isinstance(node, Mapping) else []
-                return (f"unknown key {key!r}: {where} has no {part!r}; valid: {valid} "
-                        f"(add a leading + only to append a new key)")
-            node, path = node[part], [*path, part]
-    return None

@@ -12,31 +12,13 @@ import torch
 
 from bilevel.rl.ppo import PPO
 from blct import scenarios
-from blct.experiments.build import (
-    build_policy,
-    lower_context,
-    make_eval_sim,
-    policy_mode,
-    ppo_config,
-    sim_params,
-)
-from blct.experiments.checkpoint_files import restore
+from blct.experiments.build import make_eval_sim
 from blct.experiments.evaluate import EvalResult, evaluate, policy_controller
+from blct.lower.modes import lower_context, policy_mode
+from blct.worlds import sim_params
 
-__all__ = ["evaluation_ppo", "EVAL_TIMING_KEYS", "json_safe", "write_json", "run_evaluation",
+__all__ = ["EVAL_TIMING_KEYS", "json_safe", "write_json", "run_evaluation",
            "write_test_gif"]
-
-
-def evaluation_ppo(cfg: dict[str, Any], blob: dict[str, Any]) -> PPO:
-    """A PPO shell holding a checkpoint's policy and normaliser, for evaluation."""
-    saved = blob["config"]
-    cfg = {**cfg, "lower": saved["lower"], "train": saved["train"]}
-    sim = make_eval_sim(cfg, 1)
-    ppo = PPO(build_policy(cfg, sim), sim, ppo_config(cfg))
-    # the training simulator's state (its num_envs) has no meaning for evaluation
-    restore(ppo, {**blob, "ppo": {**blob["ppo"], "env": None}}, cfg)
-    return ppo
-
 
 
 #: Keys of :meth:`EvalResult.summary` that time the machine (``timing.json``, not
@@ -76,7 +58,7 @@ def run_evaluation(ppo: PPO, cfg: dict[str, Any], run_dir: Path) -> dict[str, An
     layouts = scenarios.test_set(name)[: int(k)] if k else None
     # the context the policy's lower level needs (a checkpoint's, in mode=eval)
     context = getattr(ppo.env, "context_kind", lower_context(cfg["lower"]))
-    # What is measured is what is deployed: the onboard controller (blct.controller.onboard), where
+    # What is measured is what is deployed: the onboard controller (blct.controller), where
     # it implements the run's lower level; the PPO policy otherwise (lower=nls, brake).
     from blct.controller import onboard_evaluation
 
@@ -120,7 +102,7 @@ def run_evaluation(ppo: PPO, cfg: dict[str, Any], run_dir: Path) -> dict[str, An
 def write_test_gif(ppo: PPO, cfg: dict[str, Any], path: Path, context: str | None = None,
                    onboard: Any = None) -> None:
     """Roll out the policy on test instance 0 and write the frames to a GIF: through the
-    onboard controller ``onboard`` (a :class:`blct.controller.onboard.OnboardEvaluation`) when
+    onboard controller ``onboard`` (a :class:`blct.controller.evaluation.OnboardEvaluation`) when
     given, as the evaluation does."""
     from blct.experiments.gifs import write_episode_gif
 

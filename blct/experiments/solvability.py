@@ -79,7 +79,7 @@ def verify_solvability(
     backup = AStarPlanner(fallback) if fallback is not None else None
     out: dict[str, Any] = {
         "description": "Planner-verified solvability of the fixed DQCT test instances "
-        "(blct.experiments.compare.verify_solvability): True where an A* found a "
+        "(blct.experiments.solvability.verify_solvability): True where an A* found a "
         "collision-free path (exact box checks) from the start to the goal region.",
         "planner": "blct.baselines.AStarPlanner",
         "config": asdict(config),

@@ -15,9 +15,8 @@ TensorBoard steps after it, so an interrupted run ends with the record of an
 uninterrupted one.
 
 This module is the training loop and its record; a run's objects are built by
-:mod:`~blct.experiments.build`, checkpoints read and written by
-:mod:`~blct.experiments.checkpoint_files`, the final evaluation is
-:mod:`~blct.experiments.run_eval` (their names stay importable from here).
+:mod:`~blct.experiments.build`, checkpoints read and written by :mod:`~blct.checkpoint`,
+the final evaluation is :mod:`~blct.experiments.run_eval`.
 """
 
 from __future__ import annotations
@@ -32,48 +31,18 @@ import torch
 from tqdm import tqdm
 
 from bilevel.rl.ppo import PPO
-from blct.experiments.build import (  # noqa: F401  (re-exported)
-    LOWER_MODES,
-    VALIDATION_SEED,
-    build_lower,
+from blct.checkpoint import load_checkpoint, restore, save_checkpoint
+from blct.experiments.build import (
     build_policy,
-    lower_context,
-    make_eval_sim,
     make_training_sim,
-    policy_mode,
     ppo_config,
     seed_everything,
-    sim_params,
-    training_pool,
     validation_set,
 )
-from blct.experiments.checkpoint_files import (  # noqa: F401  (re-exported)
-    CHECKPOINT_VERSION,
-    CheckpointError,
-    check_checkpoint,
-    load_checkpoint,
-    restore,
-    save_checkpoint,
-)
 from blct.experiments.evaluate import evaluate, policy_controller
-from blct.experiments.run_eval import (  # noqa: F401  (re-exported)
-    EVAL_TIMING_KEYS,
-    evaluation_ppo,
-    json_safe,
-    run_evaluation,
-    write_json,
-    write_test_gif,
-)
+from blct.lower.modes import lower_context
 
-__all__ = [
-    "LOWER_MODES", "VALIDATION_SEED", "CHECKPOINT_VERSION", "TIMING_KEYS", "EVAL_TIMING_KEYS",
-    "CheckpointError", "seed_everything", "sim_params", "policy_mode", "lower_context",
-    "build_lower", "build_policy", "ppo_config", "make_training_sim", "training_pool",
-    "validation_set", "make_eval_sim", "save_checkpoint", "load_checkpoint",
-    "check_checkpoint", "restore", "train", "read_metrics", "write_metrics",
-    "plot_learning_curve", "evaluation_ppo", "json_safe", "write_json", "run_evaluation",
-    "write_test_gif",
-]
+__all__ = ["TIMING_KEYS", "train", "read_metrics", "write_metrics", "plot_learning_curve"]
 
 #: Per-iteration statistics that measure the machine, not the learning: kept out of
 #: ``metrics.csv`` (so it is reproducible byte for byte) and written to ``timing.csv``.

@@ -44,7 +44,8 @@ from torch import Tensor
 
 from bilevel.nls.problem import NLSProblem
 from blct.config import SimParams
-from blct.lower.qp import FAR, H_CAP, objective_matrix, velocity_rows
+from blct.lower.qp import objective_matrix, velocity_rows
+from blct.lower.rows import FAR, H_CAP
 from blct.model.geometry import box_box_signed_distance, box_corners, point_box_signed_distance
 from blct.model.kinematics import integrate, team_boxes
 

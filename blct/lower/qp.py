@@ -52,12 +52,8 @@ from blct.lower.row_kernels import (
     WITNESS_SPEED,
 )
 from blct.lower.rows import FAR, H_CAP, N_VELOCITY_ROWS
-from blct.model.geometry import (
-    box_corners,
-    compiled_applies,
-    float64_numpy,
-    point_box_distance,
-)
+from blct.model.compiled import compiled_applies, float64_numpy
+from blct.model.geometry import box_corners, point_box_distance
 from blct.model.kinematics import SIGNS, robot_velocity_matrix, team_boxes, unit
 
 REPEAT_LOOKBACK = 4  # how far back in distance order a repeated row is looked for
@@ -212,7 +208,7 @@ def collision_rows(
     Returns G (N, R, 5), h (N, R) and the witnesses' signed distances d (N, R).
     ``compiled``: the numba kernel (:func:`blct.lower.row_kernels.collision_rows_batch`, same
     formulas) on CPU tensors without gradients by default; see
-    :func:`blct.model.geometry.compiled_applies`.
+    :func:`blct.model.compiled.compiled_applies`.
     """
     check_reach(params)
     team = params.team
@@ -369,7 +365,7 @@ def constraint_rows(
     """The lower level's context: ``{"G": (N, m, 5), "h": (N, m)}``.
 
     On CPU without gradients both parts are written by the compiled kernels into one
-    array (see :func:`blct.model.geometry.compiled_applies`); otherwise torch.
+    array (see :func:`blct.model.compiled.compiled_applies`); otherwise torch.
     """
     check_reach(params)
     if compiled_applies(compiled, state, walls):

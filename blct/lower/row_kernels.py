@@ -19,7 +19,8 @@ import math
 
 import numpy as np
 
-from blct.model.box_kernels import FAST, _corners, _frames, _point_box, _sat_depth, njit
+from bilevel._numba import njit
+from blct.model.box_kernels import FAST, _corners, _frames, _point_box, _sat_depth
 from blct.model.kernel_cache import drop_stale_cache
 
 __all__ = [

@@ -179,7 +179,7 @@ def _cast_rays_env(ox, oy, dx, dy, wf, wmask, max_range, best):
 @njit(cache=True, fastmath=FAST)
 def box_rays_batch(boxes, ray_box, ray_angle, walls, mask, max_range, out):
     """Rays fixed to boxes: ray r starts at the centre of box ``ray_box[r]`` at angle
-    ``ray_angle[r]`` in that box's frame (``blct.model.geometry.box_rays``)."""
+    ``ray_angle[r]`` in that box's frame (``blct.model.rays.box_rays``)."""
     B, R, nb, W = boxes.shape[0], ray_box.shape[0], boxes.shape[1], walls.shape[1]
     cr, sr = np.cos(ray_angle), np.sin(ray_angle)
     ox, oy, dx, dy = np.empty(R), np.empty(R), np.empty(R), np.empty(R)
@@ -193,7 +193,7 @@ def box_rays_batch(boxes, ray_box, ray_angle, walls, mask, max_range, out):
 
 @njit(cache=True, fastmath=FAST)
 def cast_rays_batch(origins, directions, walls, mask, max_range, out):
-    """:func:`blct.model.geometry.cast_rays` for ``(B, R, 2)`` rays and ``(B, W, 5)`` walls."""
+    """:func:`blct.model.rays.cast_rays` for ``(B, R, 2)`` rays and ``(B, W, 5)`` walls."""
     B, R, W = origins.shape[0], origins.shape[1], walls.shape[1]
     ox, oy, dx, dy = np.empty(R), np.empty(R), np.empty(R), np.empty(R)
     wf = np.empty((W, 6))

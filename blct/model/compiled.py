@@ -14,9 +14,9 @@ def compiled_applies(compiled: bool | None, *tensors: Tensor) -> bool:
     ``compiled=None`` (auto): when numba is available, every tensor is on the CPU and none
     needs a gradient; ``False`` forces torch; ``True`` requires the kernel.
     """
-    from blct.model import box_kernels as kernels
+    from bilevel._numba import AVAILABLE
 
-    usable = kernels.AVAILABLE and all(
+    usable = AVAILABLE and all(
         t.device.type == "cpu" and not t.requires_grad for t in tensors)
     if compiled and not usable:
         raise ValueError("compiled=True needs numba and CPU tensors without gradients")

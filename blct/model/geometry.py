@@ -34,7 +34,6 @@ from torch import Tensor
 
 from blct.model.compiled import compiled_applies, float64_numpy
 from blct.model.frames import _clamp_sym, _rotate, _sign, _to_local, _to_world
-from blct.model.rays import _slab, box_rays, cast_rays, ray_box_intersection  # noqa: F401
 
 __all__ = [
     "box_corners",
@@ -44,11 +43,6 @@ __all__ = [
     "point_box_signed_distance",
     "box_box_distance",
     "box_box_signed_distance",
-    "ray_box_intersection",
-    "cast_rays",
-    "box_rays",
-    "compiled_applies",
-    "float64_numpy",
 ]
 
 

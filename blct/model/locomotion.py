@@ -27,7 +27,7 @@ velocities, fits the payload twist to them by least squares (the link stays rigi
 :func:`blct.model.kinematics.payload_twist_from_robots`) and turns each heading by its robot's
 executed yaw rate (ball joints leave headings free). Both simulator paths run the model:
 :func:`advance` in torch (the reference, and the GPU path) and a compiled kernel
-(``blct.sim.step_kernels.locomote_batch``), from the same per-step constants
+(``blct.sim.locomote_kernel.locomote_batch``), from the same per-step constants
 (:func:`coefficients`) and the same draws (:func:`step_draws`, from the simulator's
 seeded generator); ``tests/test_sim_compiled.py`` holds them to 1e-9 in float64.
 
@@ -331,7 +331,7 @@ def advance(p: LocomotionParams, command: Tensor, vel: Tensor, drift: Tensor, bi
             dt: float, draws: tuple[Tensor | None, Tensor | None]
             ) -> tuple[Tensor, Tensor, Tensor, Tensor]:
     """One step of the model for all robots (module docstring, steps 1–3), in torch: the
-    reference of the compiled kernel (``blct.sim.step_kernels._locomote_env``).
+    reference of the compiled kernel (``blct.sim.locomote_kernel._locomote_range``).
 
     ``command (N, 2, 3)``: each robot's commanded own-frame (v_x, v_y, ω); ``vel`` the lag
     state, ``drift``, ``bias``, ``yaw_error``, ``phase`` and ``params`` as the simulator

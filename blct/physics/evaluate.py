@@ -7,8 +7,8 @@ one episode per test instance (:func:`blct.physics.world.run_episodes`). ``worke
 splits the instances into chunks run by that many processes (each builds its own
 controller and models); ``workers=1`` runs them in this process. A tqdm bar counts
 finished episodes (per chunk with processes). :func:`eval_json` writes the outcomes in
-the ``eval.json`` form of ``blct.experiments.train.run_evaluation``; planning time (the controller's
-wall time, plus the planners' up-front query) goes to ``timing`` as there.
+the ``eval.json`` form of ``blct.experiments.run_eval.run_evaluation``; planning time (the
+controller's wall time, plus the planners' up-front query) goes to ``timing`` as there.
 
     python -m blct.physics.evaluate --method blct --scenario left \\
         --checkpoint runs/readme/left-detached/checkpoints/best.pt --out /tmp/eval.json
@@ -128,7 +128,7 @@ def evaluate_method(method: str, scenario: str, checkpoint: str | Path | None = 
 
 
 def eval_json(result: EvalResult, method: str, info: dict[str, Any]) -> dict[str, Any]:
-    """The ``eval.json`` form (``blct.experiments.train.run_evaluation``) of a planar evaluation,
+    """The ``eval.json`` form (``blct.experiments.run_eval.run_evaluation``) of a planar evaluation,
     with the world, the method and the timing beside the outcomes."""
     summary = result.summary()
     timing_keys = ("planning_time_per_decision_s", "planning_time_per_episode_s")
@@ -154,7 +154,7 @@ def eval_json(result: EvalResult, method: str, info: dict[str, Any]) -> dict[str
 def main(argv: list[str] | None = None) -> int:
     """``python -m blct.physics.evaluate``: one method on one test set, eval.json out."""
     from blct.experiments.methods import METHODS
-    from blct.experiments.train import write_json
+    from blct.experiments.run_eval import write_json
     from blct.physics.model import ACTUATORS
 
     ap = argparse.ArgumentParser(description=main.__doc__)

@@ -88,8 +88,8 @@ def main(argv: list[str] | None = None) -> int:
     import argparse
     import json
 
-    from blct.experiments.compare import DEFAULT_CHECKPOINTS
     from blct.experiments.methods import METHODS
+    from blct.experiments.paper import DEFAULT_CHECKPOINTS
 
     ap = argparse.ArgumentParser(description=main.__doc__)
     ap.add_argument("--scenarios", nargs="+", default=["left", "forward", "right"],

@@ -82,17 +82,14 @@ def run_planar_comparison(
 
     ``planar`` (default: the ``actuators`` preset of :data:`blct.physics.model.ACTUATORS`)
     is the world; ``checkpoints[method][scenario]`` overrides
-    :data:`blct.experiments.compare.DEFAULT_CHECKPOINTS` (the same runs as the kinematic Table I);
+    :data:`blct.experiments.paper.DEFAULT_CHECKPOINTS` (the same runs as the kinematic Table I);
     ``workers`` processes per evaluation."""
     import torch
 
-    from blct.experiments.compare import (
-        _clean,
-        load_solvability,
-        method_metrics,
-        solvable_tags,
-    )
-    from blct.experiments.train import write_json
+    from blct.experiments.compare import _clean
+    from blct.experiments.run_eval import write_json
+    from blct.experiments.solvability import load_solvability, solvable_tags
+    from blct.experiments.tables import method_metrics
     from blct.physics.evaluate import eval_json, evaluate_method
     from blct.physics.render import episode_gif
 
@@ -148,7 +145,7 @@ def run_planar_comparison(
         "Success over all instances; planning, execution and length over successful "
         "instances. Planning time per episode on one thread, batched (one controller call "
         "per control step over the active teams, shared among them; planners: + query). "
-        "RL and BLCT through the onboard controller (blct.controller.onboard), A* and RRT* "
+        "RL and BLCT through the onboard controller (blct.controller), A* and RRT* "
         "through the shared tracker; every command from MuJoCo's measured state.\n\n")
     summary = _clean({
         "world": "mujoco_planar", "planar": dataclasses.asdict(planar), "scenarios": scen,
@@ -165,11 +162,11 @@ def resolve_runs(methods: Sequence[str], scenario_names: Sequence[str], split: s
                  checkpoints: Mapping[str, Mapping[str, str | Path]] | None
                  ) -> tuple[list[str], dict[str, dict[str, Any]]]:
     """The scenarios in Table I's order and each method's checkpoints per scenario
-    (:data:`blct.experiments.compare.DEFAULT_CHECKPOINTS` overridden by ``checkpoints``),
+    (:data:`blct.experiments.paper.DEFAULT_CHECKPOINTS` overridden by ``checkpoints``),
     after refusing an unknown method, scenario or split and a missing learned checkpoint
     (before any episode runs, in every physics world)."""
-    from blct.experiments.compare import DEFAULT_CHECKPOINTS, METHODS, _order
     from blct.experiments.methods import LEARNED
+    from blct.experiments.paper import DEFAULT_CHECKPOINTS, METHODS, _order
 
     for m in methods:
         if m not in METHODS:
@@ -195,13 +192,8 @@ def write_table_one(out: Path, results: Mapping[str, Mapping[str, EvalResult]],
     """A physics world's Table I files in ``out``: ``table1.md`` (``header``, then the
     table, the outcome rates — with a fall column given ``falls`` — and success over
     solvable instances), ``table1.csv``, ``table1.tex`` and ``fig3_boxplots.png``."""
-    from blct.experiments.compare import (
-        box_plots,
-        csv_table,
-        latex_table,
-        markdown_table,
-        success_markdown,
-    )
+    from blct.experiments.plots import box_plots
+    from blct.experiments.tables import csv_table, latex_table, markdown_table, success_markdown
 
     (out / "table1.md").write_text(
         header + markdown_table(results, scen) + "\n## Outcomes (% of episodes)\n\n"

@@ -4,7 +4,7 @@
 lock-step and offers what :mod:`blct.experiments.evaluate`'s controllers read off the kinematic
 simulator, computed from the MuJoCo state:
 
-* for an onboard controller (:class:`blct.controller.onboard.EvaluateController`: BLCT and RL,
+* for an onboard controller (:class:`blct.controller.evaluation.EvaluateController`: BLCT and RL,
   ``start / measure / decide``) the attributes its ``measure`` reads — ``state``,
   ``robot_velocity()``, ``last_cmd``, ``index`` — so the *same* object that runs on the
   kinematic simulator runs here, unchanged;

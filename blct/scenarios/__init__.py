@@ -19,6 +19,7 @@ offline by :mod:`blct.scenarios.hard`). :func:`subset` tags an instance ``"wide"
 True
 """
 
+from blct.scenarios._common import REGIMES
 from blct.scenarios.geodesic import (
     INFLATION,
     RESOLUTION,
@@ -28,7 +29,6 @@ from blct.scenarios.geodesic import (
 )
 from blct.scenarios.layout import TEAM, Layout, LayoutBatch, TeamGeometry, stack, team_boxes
 from blct.scenarios.registry import (
-    REGIMES,
     SCENARIOS,
     SPLITS,
     TEST_SET_SIZE,

@@ -68,10 +68,7 @@ from scipy.sparse import csr_matrix
 from scipy.sparse.csgraph import dijkstra
 
 from blct.scenarios._geometry import box_corners, point_box_distance, segment_box_distance
-from blct.scenarios.geodesic_cache import (  # noqa: F401  (re-exported)
-    _HEADER,
-    _MAGIC,
-    CACHE_ENV,
+from blct.scenarios.geodesic_cache import (
     _read_cached,
     _write_cached,
     cache_dir,
@@ -87,7 +84,6 @@ __all__ = [
     "visible_cells",
     "compute_field",
     "build_field",
-    "cache_dir",
     "field_key",
     "FIELD_VERSION",
     "geodesic_distance",

@@ -24,7 +24,7 @@ limit of the corner: with probability :data:`HARD_RECONFIGURE` a side-by-side st
 ``w2 ~ U[0.44, 0.75]`` that only a single-file team passes (the team must reconfigure
 before the corner), else a single-file start with both corridors about the corner's
 single-file limit (``base ~ U[0.74, 0.95]``, ``w = base + U[-0.06, 0.06]``). The bands are
-calibrated against the verifying A* (:data:`blct.experiments.compare.VERIFY_CONFIG`): it turns
+calibrated against the verifying A* (:data:`blct.experiments.solvability.VERIFY_CONFIG`): it turns
 ``0.80 / 0.80`` and ``1.70 / 0.45`` but not ``0.72 / 0.72``, ``0.76 / 0.76`` or
 ``1.60 / 0.44``; the geometric pre-check is conservative here, and the hard split's
 rejection sampling keeps only instances the A* solves. Narrow goal corridors centre the

@@ -58,7 +58,7 @@ _FIELDS: dict[str, tuple[tuple[int, ...], bool, str | None]] = {
     "prev_dist": ((), True, "bounded"),
 }
 LOCOMOTION_FIELDS = tuple(name for name in _FIELDS if name.startswith("loco_"))
-# The order of blct.sim.step_kernels.first_invalid's field codes.
+# The order of blct.sim.check_kernel.first_invalid's field codes.
 _CHECKED = ("index", "steps", "state", "last_cmd", "robot_vel", *LOCOMOTION_FIELDS,
             "prev_dist", "ep_return", "path_length", "action")
 STEPS_LIMIT = 2**62  # step counts beyond it would overflow (and never truncate)

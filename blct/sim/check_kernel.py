@@ -3,7 +3,7 @@ kernels index the pool without bounds checks (see :mod:`blct.sim.validation`).""
 
 from __future__ import annotations
 
-from blct.model.box_kernels import njit
+from bilevel._numba import njit
 from blct.model.kernel_cache import drop_stale_cache
 
 __all__ = ["first_invalid"]
@@ -28,7 +28,7 @@ def first_invalid(index, n_instances, steps, max_steps, state, last_cmd, robot_v
                   loco_vel, loco_drift, loco_bias, loco_yaw_error, loco_phase, loco_params,
                   prev_dist, ep_return, path_length, action, limit):
     """``(field, environment)`` of the first invalid entry of a simulator state and action,
-    or ``(-1, -1)``. Field codes in the order of ``blct.sim.simulator._CHECKED``: 0 ``index``
+    or ``(-1, -1)``. Field codes in the order of ``blct.sim.base._CHECKED``: 0 ``index``
     outside
     ``0..n_instances−1``; 1 ``steps`` outside ``0..max_steps−1``; 2–10 ``state``,
     ``last_cmd``, ``robot_vel``, the locomotion fields (``loco_params`` must also be ≥ 0)

@@ -28,7 +28,7 @@ class Dynamics(Validated):
         """Scale commands uniformly so every robot's own-frame limits hold.
 
         Saturation is homogeneous in ``z``, so a command beyond the rescale magnitude
-        (:func:`blct.sim.step_kernels.saturation_rescale`, where it still binds) is scaled
+        (:func:`blct.sim.compiled_world.saturation_rescale`, where it still binds) is scaled
         down to it first: the same result, without overflowing intermediate velocities
         (a float32 command of 3e38 would otherwise give 0·inf = NaN).
         """

@@ -8,8 +8,8 @@ import math
 
 import numpy as np
 
-from bilevel._numba import prange
-from blct.model.box_kernels import FAST, njit
+from bilevel._numba import njit, prange
+from blct.model.box_kernels import FAST
 from blct.model.kernel_cache import drop_stale_cache
 from blct.sim.world_kernels import _wrap
 

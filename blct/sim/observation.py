@@ -1,8 +1,8 @@
 """The observation vector's layout: one definition for every reader and writer.
 
 The simulator's torch path (:meth:`blct.sim.simulator.DQCTSim.observe`), its compiled kernel
-(:func:`blct.sim.step_kernels._observe_context_range`), the gym bounds
-(:func:`blct.envs.gym_env.observation_bounds`), the planners' pose recovery
+(:func:`blct.sim.world_kernels._observe_context_range`), the gym bounds
+(:func:`blct.envs.bounds.observation_bounds`), the planners' pose recovery
 (:func:`blct.baselines.tracking.pose_from_obs`) and the onboard controller all index the
 observation through these names. The offsets are plain module-level ints, so numba folds
 them into the compiled kernels as constants (no cost per access). numba's on-disk cache

@@ -2,7 +2,7 @@
 at an outside (measured) state (:meth:`Observing.observe_at`).
 
 The observation's layout is :mod:`blct.sim.observation`'s; the torch path here and the
-compiled kernel (:func:`blct.sim.step_kernels._observe_context_range`) write the same rows.
+compiled kernel (:func:`blct.sim.world_kernels._observe_context_range`) write the same rows.
 """
 
 from __future__ import annotations
@@ -129,7 +129,7 @@ class Observing(Dynamics):
         goal_local = torch.stack([c * goal[:, 0] + s * goal[:, 1],
                                   -s * goal[:, 0] + c * goal[:, 1]], -1) / GOAL_SCALE
         # Beyond 500 m the goal vector saturates (direction kept), so the observation stays
-        # within blct.envs.gym_env.observation_bounds for every valid state.
+        # within blct.envs.bounds.observation_bounds for every valid state.
         m = goal_local.abs().amax(-1, keepdim=True)
         goal_local = torch.where(m > GOAL_OBS_MAX, goal_local / m * GOAL_OBS_MAX, goal_local)
         # Distance, and the direction of steepest geodesic descent (central differences,

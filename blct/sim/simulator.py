@@ -1,7 +1,7 @@
 """The batched DQCT simulator: tensors in, tensors out, every environment in lock-step.
 
 It implements :class:`bilevel.rl.envs.BatchedEnv`, so PPO trains on it directly; the
-gymnasium adapters in :mod:`blct.envs.gym_env` wrap it. Each environment runs one map instance
+gymnasium adapters in :mod:`blct.envs` wrap it. Each environment runs one map instance
 from a pool (a :class:`~blct.scenarios.LayoutBatch`); on autoreset it draws a new one.
 
 The action is the command *to execute* ``z = (v_x, v_y, ω_p, ω₁, ω₂)`` (payload-frame
@@ -48,23 +48,20 @@ import torch
 from torch import Tensor
 
 from blct.config import SimParams
-from blct.model.geometry import compiled_applies
+from blct.model.compiled import compiled_applies
 from blct.model.kinematics import robot_velocity_matrix
 from blct.model.locomotion import sample_episode
 from blct.scenarios import LayoutBatch
 from blct.sim import observation as obs_layout
-from blct.sim.base import (  # noqa: F401  (re-exported: the simulator's state table)
-    _CHECKED,
+from blct.sim.base import (
     _FIELDS,
     CONTEXTS,
     LOCOMOTION_FIELDS,
-    STATE_LIMIT,
-    STEPS_LIMIT,
 )
 from blct.sim.compiled_world import saturation_rescale
 from blct.sim.observing import Observing
 
-__all__ = ["CONTEXTS", "LOCOMOTION_FIELDS", "STATE_LIMIT", "STEPS_LIMIT", "DQCTSim"]
+__all__ = ["DQCTSim"]
 
 
 class DQCTSim(Observing):

@@ -19,17 +19,10 @@ import math
 
 import numpy as np
 
-from bilevel._numba import prange
+from bilevel._numba import njit, prange
 from blct.lower.row_kernels import _barrier_rows_env, _velocity_rows_env
 from blct.lower.rows import N_VELOCITY_ROWS
-from blct.model.box_kernels import (
-    FAST,
-    _any_overlap_env,
-    _box_ray_starts,
-    _cast_rays_env,
-    _corners,
-    njit,
-)
+from blct.model.box_kernels import FAST, _any_overlap_env, _box_ray_starts, _cast_rays_env, _corners
 from blct.model.kernel_cache import drop_stale_cache
 from blct.sim.observation import (
     DESCENT_AT,
@@ -241,7 +234,7 @@ def _observe_context_range(lo, hi, rows, state, last_cmd, index,
 
 
 # Entry points: the same per-environment code on one thread, or over contiguous chunks of
-# the batch on ``chunks`` threads (bit-identical results; see bilevel.qp.kernels.launch).
+# the batch on ``chunks`` threads (bit-identical results; see bilevel._numba.launch).
 @njit(cache=True, fastmath=FAST)
 def step_batch(state, *args):
     _step_range(0, state.shape[0], state, *args)

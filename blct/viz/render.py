@@ -8,8 +8,7 @@ range rays and the payload's trail, with the view fitted to the map.
 :func:`episode_frames` draws a recorded episode (the evaluation's ``record=True`` states and
 final pose) and :func:`write_gif` writes frames with imageio. This module only draws: the
 simulator is read (its maps, parameters and current state), never stepped; an episode
-to render is run by the evaluation's loop (:func:`blct.experiments.gifs.write_episode_gif`,
-importable from here as before).
+to render is run by the evaluation's loop (:func:`blct.experiments.gifs.write_episode_gif`).
 
 Every frame draws on a fresh :class:`matplotlib.figure.Figure` with its own Agg canvas
 (no ``pyplot``, no global state), so rendering works headless and from any thread.
@@ -20,20 +19,18 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, cast
+from typing import TYPE_CHECKING, cast
 
 import numpy as np
 import torch
 from torch import Tensor
 
-from blct.model.geometry import cast_rays
 from blct.model.kinematics import team_boxes
+from blct.model.rays import cast_rays
 
 if TYPE_CHECKING:
     from blct.sim.simulator import DQCTSim
 
-# write_episode_gif stays importable from here (module __getattr__ below) but is documented
-# where it lives, blct.experiments.gifs
 __all__ = ["render_frame", "episode_frames", "write_gif"]
 
 WALL_COLOUR = "#8c8c8c"
@@ -222,13 +219,3 @@ def episode_frames(
         frames.append(render_frame(sim, env_index, end, rays, size, state=final_state,
                                    instance=k, title=final_title))
     return frames
-
-
-def __getattr__(name: str) -> Any:
-    """``write_episode_gif`` stays importable from here; it runs an episode, so it lives
-    with the evaluation (:mod:`blct.experiments.gifs`)."""
-    if name == "write_episode_gif":
-        from blct.experiments.gifs import write_episode_gif
-
-        return write_episode_gif
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

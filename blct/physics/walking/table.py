@@ -158,16 +158,13 @@ def run_walking_comparison(
 ) -> dict[str, Any]:
     """Table I in the walking world (module docstring) on the first ``instances`` of each
     scenario's ``split`` test set; returns the summary. ``checkpoints[method][scenario]``
-    overrides :data:`blct.experiments.compare.DEFAULT_CHECKPOINTS`."""
+    overrides :data:`blct.experiments.paper.DEFAULT_CHECKPOINTS`."""
     import torch
 
-    from blct.experiments.compare import (
-        _clean,
-        load_solvability,
-        method_metrics,
-        solvable_tags,
-    )
+    from blct.experiments.compare import _clean
     from blct.experiments.methods import LEARNED
+    from blct.experiments.solvability import load_solvability, solvable_tags
+    from blct.experiments.tables import method_metrics
     from blct.physics.render import episode_gif
     from blct.physics.table import resolve_runs, write_table_one
     from blct.physics.walking.evaluate import _kinematic_success, summary

@@ -13,7 +13,7 @@ or the floor.
 The loop (:func:`run_episode`): every 0.1 s the team's state is measured from the physics
 (payload pose, the two headings, each robot's own-frame velocity over the last step), a
 ``decide(state, velocity) -> command (5,)`` callable makes the team command
-(:class:`blct.controller.onboard.Controller` is one), the command is saturated to the robots'
+(:class:`blct.controller.controller.Controller` is one), the command is saturated to the robots'
 limits as the kinematic simulator does (:func:`blct.model.kinematics.saturate`) and split into
 each robot's own-frame (v_x, v_y, ω), which its trot controller follows until the next
 decision. An episode ends at the goal (payload centre within the tolerance), at the first

@@ -41,9 +41,10 @@ from exec_time import seed_cells  # this folder's sibling script (on sys.path wh
 from blct import scenarios
 from blct.experiments.evaluate import evaluate
 from blct.experiments.methods import _policy, method_factory
-from blct.experiments.robustness import evaluate_world, world_params
+from blct.experiments.robustness import evaluate_world
 from blct.model.locomotion import preset
 from blct.sim.observation import DIST, GOAL_SCALE
+from blct.worlds import world_params
 
 HERE = Path(__file__).resolve().parent
 #: label -> (method, checkpoint): the default runs, and BLCT's default until 2026-12-22

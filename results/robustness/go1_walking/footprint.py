@@ -31,9 +31,9 @@ import torch
 from blct import scenarios
 from blct.experiments.evaluate import evaluate
 from blct.experiments.methods import method_factory
-from blct.experiments.robustness import world_params
 from blct.model.geometry import any_overlap
 from blct.model.kinematics import team_boxes
+from blct.worlds import world_params
 
 ROOT = Path(__file__).resolve().parents[3]
 WALKING = ROOT / "results" / "compare" / "mujoco_walking" / "per_instance"

@@ -1,5 +1,7 @@
 """Training checkpoints on disk: versioned, written atomically, validated on load, and
-restored into a policy only when its architecture and lower-level mode match."""
+restored into a policy only when its architecture and lower-level mode match. Below both
+the training run (:mod:`blct.experiments`, which writes them) and the onboard controller
+(:mod:`blct.controller`, which reads them without the training stack)."""
 
 from __future__ import annotations
 
@@ -9,7 +11,7 @@ from typing import Any
 import torch
 
 from bilevel.rl.ppo import PPO
-from blct.experiments.build import policy_mode
+from blct.lower.modes import policy_mode
 
 __all__ = ["CHECKPOINT_VERSION", "CheckpointError", "save_checkpoint", "load_checkpoint",
            "check_checkpoint", "restore"]
