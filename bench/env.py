@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import argparse
 import cProfile
+import importlib
 import io
 import pstats
 import sys
@@ -124,7 +125,7 @@ class VMASBench:
 
 def vmas_available() -> str | None:
     try:
-        import vmas  # noqa: F401
+        importlib.import_module("vmas")
     except Exception as e:  # noqa: BLE001 - report why, then skip the column
         return f"{type(e).__name__}: {e}"
     return None

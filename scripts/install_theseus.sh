@@ -59,6 +59,7 @@ else
 fi
 # Check: theseus imports and solves, numpy is still 2.x, cvxpy / cvxpylayers still import.
 OMP_NUM_THREADS=1 "$py" - <<'EOF'
+import importlib
 import warnings
 
 import numpy
@@ -79,7 +80,7 @@ assert torch.allclose(values["x"], torch.ones(2, 3, dtype=torch.float64))
 versions = f"theseus {th.__version__}, torch {torch.__version__}, numpy {numpy.__version__}"
 try:
     import cvxpy
-    import cvxpylayers  # noqa: F401
+    importlib.import_module("cvxpylayers")
 
     versions += f", cvxpy {cvxpy.__version__}"
 except ImportError:

@@ -56,10 +56,7 @@ import torch
 from blct import scenarios
 from blct.baselines import AStarConfig, RRTStarConfig
 from blct.config import SimParams
-from blct.experiments.checkpoints import (
-    _print,
-    ensure_checkpoint,
-)
+from blct.experiments.checkpoints import _print, ensure_checkpoint
 from blct.experiments.evaluate import EvalResult, evaluate, policy_controller
 from blct.experiments.methods import (
     planning_time_alone,
@@ -76,10 +73,7 @@ from blct.experiments.paper import (
     _order,
 )
 from blct.experiments.plots import box_plots
-from blct.experiments.solvability import (
-    load_solvability,
-    solvable_tags,
-)
+from blct.experiments.solvability import load_solvability, solvable_tags
 from blct.experiments.tables import (
     csv_table,
     latex_table,

@@ -68,11 +68,7 @@ from scipy.sparse import csr_matrix
 from scipy.sparse.csgraph import dijkstra
 
 from blct.scenarios._geometry import box_corners, point_box_distance, segment_box_distance
-from blct.scenarios.geodesic_cache import (
-    _read_cached,
-    _write_cached,
-    cache_dir,
-)
+from blct.scenarios.geodesic_cache import _read_cached, _write_cached, cache_dir
 
 __all__ = [
     "RESOLUTION",

@@ -53,11 +53,7 @@ from blct.model.kinematics import robot_velocity_matrix
 from blct.model.locomotion import sample_episode
 from blct.scenarios import LayoutBatch
 from blct.sim import observation as obs_layout
-from blct.sim.base import (
-    _FIELDS,
-    CONTEXTS,
-    LOCOMOTION_FIELDS,
-)
+from blct.sim.base import _FIELDS, CONTEXTS, LOCOMOTION_FIELDS
 from blct.sim.compiled_world import saturation_rescale
 from blct.sim.observing import Observing
 
