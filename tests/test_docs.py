@@ -38,4 +38,4 @@ def test_api_reference_builds_without_the_optional_extras(tmp_path: Path):
                         r"([\w.]+)(?: \(from [^)]*\))?:\n", res.stderr)
     core = [m for m in failed if not m.startswith(OPTIONAL)]
     assert not core, res.stderr[-3000:]
-    assert "blct.sim.simulator" in (out / "blct" / "sim.html").read_text()
+    assert 'href="sim/simulator.html"' in (out / "blct" / "sim.html").read_text()  # its modules
