@@ -37,7 +37,6 @@ The parts: :mod:`.single` (the single env), :mod:`.vector` (the native vector en
 bounds), :mod:`.pools` (the cached instance pools, parameters) and :mod:`.helpers`.
 """
 
-from blct import ENV_ID
 from blct.envs.bounds import observation_bounds
 from blct.envs.pools import SPLITS, make_pool, sim_params
 from blct.envs.projector import LowerLevelProjector
@@ -45,7 +44,6 @@ from blct.envs.single import DQCTEnv
 from blct.envs.vector import DQCTVectorEnv
 
 __all__ = [
-    "ENV_ID",
     "SPLITS",
     "DQCTEnv",
     "DQCTVectorEnv",
