@@ -193,7 +193,8 @@ def _append_fit(r: dict, command: np.ndarray, executed: np.ndarray, gait_freq: f
 def team_tracking(count: int, run: str, gait_freq: float) -> dict:
     """Lag fits and residuals of the walking team's robots under a trained controller."""
     from blct.controller import Controller
-    from blct.physics.walking.team import WalkingTeam, run_episode
+    from blct.physics.walking.episodes import run_episode
+    from blct.physics.walking.team import WalkingTeam
     from blct.scenarios import test_set
 
     ctrl = Controller.load(run, fallback="solver")

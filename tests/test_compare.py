@@ -15,7 +15,7 @@ import pytest
 
 from blct import scenarios as S
 from blct.experiments import compare
-from blct.experiments.evaluate import EvalResult
+from blct.worlds import EvalResult
 
 
 def _result(scenario, success, execution, length, planning, solvable, collision=None):

@@ -1,8 +1,7 @@
 """Evaluation's safety margins at a lower cost, with the same values: the clearance of a
 subset of environments (at given poses) equals the whole batch's, bit for bit, and
-:func:`blct.experiments.evaluate.evaluate` (clearance of the active environments only) reports what
-the
-whole-batch computation reports."""
+:func:`blct.experiments.evaluate.evaluate` (clearance of the active environments only, in
+:class:`blct.sim.world.KinematicWorld`) reports what the whole-batch computation reports."""
 
 from __future__ import annotations
 
@@ -14,6 +13,7 @@ from blct import scenarios
 from blct.config import SimParams
 from blct.experiments import evaluate as ev
 from blct.sim.simulator import DQCTSim
+from blct.sim.world import KinematicWorld
 
 
 def make_sim(n: int = 12, **params) -> DQCTSim:
@@ -45,16 +45,15 @@ def test_subset_clearance_equals_the_whole_batch():
         sim.clearance(torch.tensor([sim.num_envs]))
 
 
-def whole_batch_clearance(sim, info, done, state_before, active):
-    """The former computation: every environment, then the reset ones at their final pose."""
+def whole_batch_clearance(self, reached, running):
+    """The whole batch's computation: every environment at the poses reached, then the
+    finished ones set to ``inf`` (nothing reads them)."""
+    sim = self.sim
+    now = sim.state
+    sim.state = reached.to(now)
     clear = sim.clearance().cpu().numpy().astype(np.float64)
-    if bool(done.any()):
-        envs = done.nonzero().squeeze(-1)
-        now = sim.state.clone()
-        final = info.get("final_state")
-        sim.state[envs] = (final[envs] if final is not None else state_before[envs]).to(now)
-        clear[envs.numpy()] = sim.clearance().cpu().numpy()[envs.numpy()]
-        sim.state = now
+    sim.state = now
+    clear[~running.numpy()] = np.inf
     return clear
 
 
@@ -69,7 +68,7 @@ def test_evaluation_margins_equal_the_whole_batch_computation(monkeypatch, world
     params = SimParams(time_limit=6.0, **world)
     gen.manual_seed(1)
     lean = ev.evaluate(controller, "left", params, instances=layouts)
-    monkeypatch.setattr(ev, "_clearance_after_step", whole_batch_clearance)
+    monkeypatch.setattr(KinematicWorld, "_clearance", whole_batch_clearance)
     gen.manual_seed(1)
     ref = ev.evaluate(controller, "left", params, instances=layouts)
     assert len(set(lean.decisions.tolist())) > 1  # some episodes ended before others

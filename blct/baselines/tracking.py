@@ -41,11 +41,12 @@ from torch import Tensor
 from bilevel.qp.layer import QPLayer
 from blct.baselines.paths import PlanResult, densify, path_times
 from blct.config import SimParams
-from blct.experiments.evaluate import EvalResult, evaluate
+from blct.experiments.evaluate import evaluate
 from blct.lower.qp import DQCTLowerLevel, box_only
 from blct.model.kinematics import saturate
 from blct.scenarios import Layout, test_set
 from blct.sim.observation import GOAL, GOAL_SCALE, HEADING_AT, REL_COS, REL_SIN
+from blct.worlds import EvalResult
 
 __all__ = ["Planner", "PathTracker", "PlannedController", "pose_from_obs", "evaluate_planner"]
 

@@ -6,7 +6,7 @@ pools (:mod:`.pools`). :mod:`.gym_env` keeps the names of the former single modu
 
 from blct import ENV_ID
 from blct.envs.bounds import observation_bounds
-from blct.envs.pools import SPLITS, make_pool, sim_params
+from blct.envs.pools import SPLITS, env_params, make_pool
 from blct.envs.projector import LowerLevelProjector
 from blct.envs.single import DQCTEnv
 from blct.envs.vector import DQCTVectorEnv
@@ -19,7 +19,7 @@ __all__ = [
     "LowerLevelProjector",
     "make_pool",
     "observation_bounds",
-    "sim_params",
+    "env_params",
 ]
 
 # private helpers of the former single module, importable from here as before (old code and

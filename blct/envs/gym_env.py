@@ -42,13 +42,13 @@ from __future__ import annotations
 from blct import ENV_ID
 from blct.envs.bounds import observation_bounds
 from blct.envs.helpers import _check_actions, _fps, _RecordingSim, _seed_int
-from blct.envs.pools import SPLITS, _cached_pool, make_pool, sim_params
+from blct.envs.pools import SPLITS, _cached_pool, env_params, make_pool
 from blct.envs.projector import LowerLevelProjector
 from blct.envs.single import DQCTEnv
 from blct.envs.vector import DQCTVectorEnv
 
 __all__ = [
     "ENV_ID", "SPLITS", "DQCTEnv", "DQCTVectorEnv", "LowerLevelProjector", "make_pool",
-    "observation_bounds", "sim_params", "_RecordingSim", "_cached_pool", "_check_actions",
+    "observation_bounds", "env_params", "_RecordingSim", "_cached_pool", "_check_actions",
     "_fps", "_seed_int",
 ]

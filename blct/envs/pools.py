@@ -10,7 +10,7 @@ from blct import scenarios
 from blct.config import SimParams
 from blct.scenarios import LayoutBatch
 
-__all__ = ["SPLITS", "make_pool", "sim_params"]
+__all__ = ["SPLITS", "make_pool", "env_params"]
 
 SPLITS = ("train", "test")
 
@@ -47,10 +47,12 @@ def make_pool(
     return _cached_pool(scenario, split, pool_size, pool_seed)
 
 
-def sim_params(
+def env_params(
     params: dict[str, Any] | SimParams | None, max_episode_steps: int | None = None
 ) -> SimParams:
-    """SimParams from a mapping; ``max_episode_steps`` (if given) sets the time limit.
+    """The SimParams of an env's ``params=`` (a mapping of the ``sim`` fields, or
+    SimParams); ``max_episode_steps`` (gymnasium's, if given) sets the time limit. (A run
+    configuration's are :func:`blct.experiments.build.sim_params`'s.)
 
     Raises a ValueError when ``params`` sets a ``time_limit`` that disagrees with
     ``max_episode_steps``.

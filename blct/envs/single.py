@@ -14,7 +14,7 @@ from torch import Tensor
 from bilevel import STATUS_NAMES
 from blct.envs.bounds import observation_bounds
 from blct.envs.helpers import _check_actions, _fps, _RecordingSim
-from blct.envs.pools import make_pool, sim_params
+from blct.envs.pools import env_params, make_pool
 from blct.envs.projector import LowerLevelProjector
 from blct.viz.render import render_frame
 
@@ -57,7 +57,7 @@ class DQCTEnv(gym.Env):
             raise ValueError(
                 f"unknown render_mode {render_mode!r}; valid: {self.metadata['render_modes']}"
             )
-        sp = sim_params(params)
+        sp = env_params(params)
         self.scenario = scenario
         self.render_mode = render_mode
         self.render_size = cast("tuple[int, int]", tuple(render_size))

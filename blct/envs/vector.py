@@ -13,7 +13,7 @@ from torch import Tensor
 
 from blct.envs.bounds import observation_bounds
 from blct.envs.helpers import _check_actions, _fps, _seed_int
-from blct.envs.pools import make_pool, sim_params
+from blct.envs.pools import env_params, make_pool
 from blct.envs.projector import LowerLevelProjector
 from blct.sim.simulator import DQCTSim
 from blct.viz.render import render_frame
@@ -62,7 +62,7 @@ class DQCTVectorEnv(gym.vector.VectorEnv):
             raise ValueError(
                 f"unknown render_mode {render_mode!r}; valid: {self.metadata['render_modes']}"
             )
-        sp = sim_params(params, max_episode_steps)
+        sp = env_params(params, max_episode_steps)
         self.num_envs = num_envs
         self.scenario = scenario
         self.render_mode = render_mode

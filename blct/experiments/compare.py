@@ -62,7 +62,7 @@ from blct.experiments.checkpoints import (  # noqa: F401  (re-exported)
     parse_checkpoint_items,
     train_overrides,
 )
-from blct.experiments.evaluate import EvalResult, evaluate, policy_controller
+from blct.experiments.evaluate import evaluate, policy_controller
 from blct.experiments.methods import (  # noqa: F401  (re-exported)
     _policy,
     make_planner,
@@ -88,6 +88,7 @@ from blct.experiments.paper import (  # noqa: F401  (re-exported)
     _scenarios,
 )
 from blct.experiments.plots import box_plots
+from blct.experiments.run_eval import json_safe
 from blct.experiments.solvability import (  # noqa: F401  (re-exported)
     DEFAULT_ASTAR,
     SOLVABILITY_JSON,
@@ -109,6 +110,7 @@ from blct.experiments.tables import (  # noqa: F401  (re-exported)
     table_rows,
     timing_markdown,
 )
+from blct.worlds import EvalResult
 
 __all__ = [
     "METHODS",
@@ -337,7 +339,7 @@ def run_comparison(
     if worlds:
         summary["worlds"] = _world_tables(scen, methods, extra, out, worlds, splits,
                                           noise_seeds, instances, log)
-    summary = _clean(summary)
+    summary = json_safe(summary)
     (out / "summary.json").write_text(json.dumps(summary, indent=1))
     return summary
 
@@ -373,16 +375,3 @@ def _planning_alone(result: EvalResult, alone: np.ndarray | None) -> EvalResult:
     import dataclasses
 
     return dataclasses.replace(result, planning_time=np.asarray(alone, float))
-
-
-def _clean(x: Any) -> Any:
-    """JSON-ready copy: numpy scalars to Python, NaN and ±inf to ``None``."""
-    if isinstance(x, Mapping):
-        return {str(k): _clean(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [_clean(v) for v in x]
-    if isinstance(x, (np.floating, np.integer, np.bool_)):
-        x = x.item()
-    if isinstance(x, float) and not math.isfinite(x):
-        return None
-    return x

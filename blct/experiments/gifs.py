@@ -1,8 +1,8 @@
 """GIFs of single episodes: run by the evaluation's episode loop, drawn by :mod:`blct.viz`.
 
 :func:`write_episode_gif` takes a :class:`~blct.sim.simulator.DQCTSim` (the episode is
-:func:`blct.experiments.evaluate.rollout` with ``record=True``, the same loop that
-produces Table I's numbers) or a Gymnasium :class:`blct.envs.gym_env.DQCTEnv` (the
+:func:`blct.worlds.run_episodes` with ``record=True``, the same loop that produces Table I's
+numbers) or a Gymnasium :class:`blct.envs.gym_env.DQCTEnv` (the
 episode is the env's own ``reset``/``step``, wrappers included, drawn with its
 ``render_rgb``). :mod:`blct.viz.render` only draws recorded states.
 """
@@ -15,8 +15,9 @@ from typing import Any
 
 import numpy as np
 
-from blct.experiments.evaluate import rollout
+from blct.sim.world import KinematicWorld
 from blct.viz.render import episode_frames, write_gif
+from blct.worlds import run_episodes
 
 __all__ = ["write_episode_gif"]
 
@@ -78,8 +79,11 @@ def _sim_episode(sim: Any, controller: Callable[..., Any], env_index: int, seed:
     if hasattr(controller, "decide") and (layouts is None or len(layouts) != len(sim.pool)):
         raise ValueError("a measured-state controller needs the simulator's layouts=")
     limit = max_steps if max_steps is not None else sim.params.max_steps
-    result = rollout(sim, controller, layouts, record=True, seed=seed, max_steps=limit)
+    result = run_episodes(KinematicWorld(sim, layouts), controller, record=True, seed=seed,
+                          max_steps=limit)
     final = result.final_states[env_index]
+    states = result.trajectories[env_index]  # its end pose is drawn as the final frame
+    states = states if final is None else states[:-1]
     metrics = result.episode_metrics[env_index]
     title = None
     if final is not None:
@@ -87,7 +91,7 @@ def _sim_episode(sim: Any, controller: Callable[..., Any], env_index: int, seed:
                         if metrics[key] > 0), "")
         title = (f"instance {int(metrics['instance'])}   "
                  f"t = {metrics['execution_time']:.1f} s   {outcome}")
-    frames = episode_frames(sim, result.trajectories[env_index], env_index,
+    frames = episode_frames(sim, states, env_index,
                             instance=int(metrics["instance"]) if metrics else None,
                             final_state=final, final_title=title, every=every, rays=rays,
                             size=size)

@@ -33,8 +33,9 @@ from blct.baselines import (
 )
 from blct.baselines.paths import PlanResult
 from blct.config import SimParams
-from blct.experiments.evaluate import Controller, EvalResult, evaluate, policy_controller
+from blct.experiments.evaluate import evaluate, policy_controller
 from blct.experiments.paper import LABELS
+from blct.worlds import Controller, EvalResult
 
 METHODS = ("astar", "rrtstar", "rl", "blct")
 LEARNED = ("rl", "blct")

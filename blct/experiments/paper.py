@@ -5,7 +5,7 @@ from __future__ import annotations
 
 from collections.abc import Iterable, Mapping, Sequence
 
-from blct.experiments.evaluate import EvalResult
+from blct.worlds import EvalResult
 
 __all__ = ["METHODS", "LABELS", "SCENARIO_ORDER", "SHORT", "METRICS", "PAPER_TABLE_I",
            "DEFAULT_CHECKPOINTS", "TRAIN_OVERRIDES", "MODE_OF", "Results"]

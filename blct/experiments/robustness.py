@@ -23,7 +23,8 @@ import numpy as np
 
 from blct import scenarios
 from blct.config import SimParams
-from blct.experiments.evaluate import Controller, EvalResult, evaluate
+from blct.experiments.evaluate import evaluate
+from blct.worlds import Controller, EvalResult
 
 World = Any  # a preset name (str) or a blct.model.locomotion.LocomotionParams
 SUBSETS = ("wide", "reconfigure", "narrow")

@@ -5,9 +5,11 @@ from __future__ import annotations
 
 import json
 import math
+from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import torch
 
 from bilevel.rl.ppo import PPO
@@ -21,7 +23,8 @@ from blct.experiments.build import (
     sim_params,
 )
 from blct.experiments.checkpoint_files import restore
-from blct.experiments.evaluate import EvalResult, evaluate, policy_controller
+from blct.experiments.evaluate import evaluate, policy_controller
+from blct.worlds import EvalResult
 
 __all__ = ["evaluation_ppo", "EVAL_TIMING_KEYS", "json_safe", "write_json", "run_evaluation",
            "write_test_gif"]
@@ -45,14 +48,22 @@ EVAL_TIMING_KEYS = ("planning_time_per_decision_s", "planning_time_per_episode_s
 
 
 def json_safe(x: Any) -> Any:
-    """``x`` with every NaN / inf float as ``None`` (JSON has no NaN; ``null`` = no value)."""
-    if isinstance(x, dict):
-        return {k: json_safe(v) for k, v in x.items()}
+    """``x`` as strict JSON holds it: mappings (keys as strings) and lists or tuples copied,
+    numpy scalars as Python's, every NaN / inf float as ``None`` (JSON has no NaN; ``null``
+    = no value). The one sanitizer of every JSON file the project writes."""
+    if isinstance(x, Mapping):
+        return {_json_key(k): json_safe(v) for k, v in x.items()}
     if isinstance(x, list | tuple):
         return [json_safe(v) for v in x]
+    if isinstance(x, np.generic):
+        x = x.item()
     if isinstance(x, float) and not math.isfinite(x):
         return None
     return x
+
+
+def _json_key(k: Any) -> str:
+    return k if isinstance(k, str) else str(k.item() if isinstance(k, np.generic) else k)
 
 
 def write_json(path: Path, data: Any) -> None:

@@ -11,7 +11,6 @@ from typing import Any
 
 import numpy as np
 
-from blct.experiments.evaluate import EvalResult
 from blct.experiments.markdown import markdown_rows
 from blct.experiments.paper import (
     LABELS,
@@ -22,6 +21,7 @@ from blct.experiments.paper import (
     _methods,
     _scenarios,
 )
+from blct.worlds import EvalResult
 
 __all__ = ["method_metrics", "table_rows", "markdown_table", "success_markdown",
            "timing_markdown", "latex_table", "csv_table"]

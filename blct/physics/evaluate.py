@@ -3,7 +3,8 @@
 :func:`evaluate_method` builds the method exactly as the kinematic evaluations do
 (:func:`blct.experiments.methods.method_factory`; the learned ones as the onboard controller, the
 planners planning every instance once and tracking with the shared tracker) and runs
-one episode per test instance (:func:`blct.physics.world.run_episodes`). ``workers > 1``
+one episode per test instance (:func:`blct.worlds.run_episodes` on
+:class:`blct.physics.world.PlanarTeams`). ``workers > 1``
 splits the instances into chunks run by that many processes (each builds its own
 controller and models); ``workers=1`` runs them in this process. A tqdm bar counts
 finished episodes (per chunk with processes). :func:`eval_json` writes the outcomes in
@@ -28,8 +29,8 @@ from typing import Any
 import numpy as np
 
 from blct import scenarios
-from blct.experiments.evaluate import EvalResult
 from blct.physics.model import PlanarParams
+from blct.worlds import EvalResult, run_episodes
 
 
 def assuming(checkpoint: str | Path, preset: str) -> Any:
@@ -46,14 +47,15 @@ def _run_chunk(job: tuple) -> tuple[EvalResult, dict[str, Any]]:
     import torch
 
     from blct.experiments.methods import method_factory
-    from blct.physics.world import run_episodes
+    from blct.physics.world import PlanarTeams
 
     method, scenario, layouts, checkpoint, planar, record, threads, bar, lower_world = job
     torch.set_num_threads(threads)
     make, info = method_factory(method, scenario, layouts, checkpoint, onboard=True,
                                 lower_world=lower_world)
-    result = run_episodes(make(), layouts, info["params"], planar, info["context"],
-                          record=record, scenario=scenario, progress=bar)
+    world = PlanarTeams(layouts, info["params"], planar, info["context"])
+    result = run_episodes(world, make(), scenario, record=record,
+                          progress=None if bar is None else bar.update)
     if "planning_time_s" in info:  # the planners' query, before the episode
         result.planning_time = result.planning_time + np.asarray(info["planning_time_s"])
     keep = {k: v for k, v in info.items()
@@ -69,7 +71,9 @@ def concat(results: Sequence[EvalResult]) -> EvalResult:
               for f in dataclasses.fields(EvalResult)
               if isinstance(getattr(first, f.name), np.ndarray)}
     return dataclasses.replace(first, **arrays,
-                               trajectories=[t for r in results for t in r.trajectories])
+                               trajectories=[t for r in results for t in r.trajectories],
+                               final_states=[t for r in results for t in r.final_states],
+                               episode_metrics=[m for r in results for m in r.episode_metrics])
 
 
 def evaluate_method(method: str, scenario: str, checkpoint: str | Path | None = None,

@@ -4,7 +4,7 @@ world with stiff, near-ideal actuators, instance by instance.
 :func:`compare_worlds` runs one method on the same instances twice — in
 :class:`blct.sim.simulator.DQCTSim` with ``locomotion=ideal``
 (:func:`blct.experiments.evaluate.evaluate`) and in
-the planar world (:func:`blct.physics.world.run_episodes`, default the ``ideal``
+the planar world (:class:`blct.physics.world.PlanarTeams`, default the ``ideal``
 actuators: 0.1 ms lag, no effective force limit) — with the *same* controller object
 built by :func:`blct.experiments.methods.method_factory` (``onboard=True``), and reports per
 instance whether the outcome (success / collision / timeout) agrees and how far the
@@ -51,7 +51,8 @@ def compare_worlds(method: str, scenario: str, layouts: Sequence[scenarios.Layou
     from blct.experiments.evaluate import evaluate
     from blct.experiments.methods import method_factory
     from blct.model.locomotion import LocomotionParams
-    from blct.physics.world import run_episodes
+    from blct.physics.world import PlanarTeams
+    from blct.worlds import run_episodes
 
     layouts = list(layouts)
     planar = planar or PlanarParams.preset("ideal")
@@ -63,13 +64,14 @@ def compare_worlds(method: str, scenario: str, layouts: Sequence[scenarios.Layou
     try:
         kin = evaluate(make(), scenario, params, instances=layouts, record=True,
                        context=info["context"])
-        mj = run_episodes(make(), layouts, params, planar, info["context"], record=True,
-                          scenario=scenario)
+        mj = run_episodes(PlanarTeams(layouts, params, planar, info["context"]), make(),
+                          scenario, record=True)
     finally:
         torch.set_num_threads(threads)
     pos = np.zeros(len(layouts))
     head = np.zeros(len(layouts))
     for i, (a, b) in enumerate(zip(kin.trajectories, mj.trajectories)):
+        a = a[:-1]  # the kinematic poses up to its last decision, the MuJoCo ones to its end
         n = min(len(a), len(b))
         pos[i] = np.linalg.norm(a[:n, :2] - b[:n, :2], axis=-1).max()
         d = np.angle(np.exp(1j * (a[:n, 2:5] - b[:n, 2:5])))

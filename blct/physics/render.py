@@ -76,7 +76,7 @@ def episode_gif(layout: Layout, states: Sequence[np.ndarray] | np.ndarray, path:
                 sim: SimParams | None = None, planar: PlanarParams | None = None,
                 size: int = 320, every: int = 2, renderer: str = "auto") -> dict[str, Any]:
     """Write the episode of measured ``states`` (a ``trajectories`` entry of
-    :func:`blct.physics.world.run_episodes`) as a GIF, every ``every``-th state and the
+    :func:`blct.worlds.run_episodes`) as a GIF, every ``every``-th state and the
     last. ``renderer``: ``"mujoco"``, ``"topdown"`` or ``"auto"`` (MuJoCo, else top-down).
     Returns ``{"path", "frames", "renderer"}``."""
     from blct.viz.render import write_gif

@@ -32,8 +32,8 @@ from typing import Any
 import numpy as np
 
 from blct import scenarios
-from blct.experiments.evaluate import EvalResult
 from blct.physics.model import PlanarParams
+from blct.worlds import EvalResult
 
 
 def outcome_markdown(results: Mapping[str, Mapping[str, EvalResult]],
@@ -87,11 +87,11 @@ def run_planar_comparison(
     import torch
 
     from blct.experiments.compare import (
-        _clean,
         load_solvability,
         method_metrics,
         solvable_tags,
     )
+    from blct.experiments.run_eval import json_safe
     from blct.experiments.train import write_json
     from blct.physics.evaluate import eval_json, evaluate_method
     from blct.physics.render import episode_gif
@@ -150,7 +150,7 @@ def run_planar_comparison(
         "per control step over the active teams, shared among them; planners: + query). "
         "RL and BLCT through the onboard controller (blct.controller.onboard), A* and RRT* "
         "through the shared tracker; every command from MuJoCo's measured state.\n\n")
-    summary = _clean({
+    summary = json_safe({
         "world": "mujoco_planar", "planar": dataclasses.asdict(planar), "scenarios": scen,
         "split": split,
         "methods": list(methods), "instances": instances or scenarios.TEST_SET_SIZE,

@@ -23,7 +23,8 @@ from typing import Any
 
 import numpy as np
 
-from blct.physics.walking.team import EpisodeResult, TeamWorldParams, WalkingTeam, run_episode
+from blct.physics.walking.episodes import EpisodeResult, run_episode
+from blct.physics.walking.team import TeamWorldParams, WalkingTeam
 
 
 def summary(rows: list[dict[str, Any]]) -> dict[str, Any]:

@@ -2,19 +2,20 @@
 mujoco_walking``).
 
 :func:`run_walking_comparison` walks every method over every scenario's test set with two
-Go1s carrying the payload (:class:`~blct.physics.walking.team.WalkingTeam`,
-:func:`~blct.physics.walking.team.run_episode`, 10 Hz, every command from the measured
-state and velocities):
+Go1s carrying the payload (:class:`~blct.physics.walking.episodes.WalkingTeams` through
+the one episode loop, :func:`blct.worlds.run_episodes`; 10 Hz, every command from the
+measured state and velocities):
 
 * RL and BLCT exactly as :mod:`blct.physics.walking.evaluate` walks them: the onboard
-  controller (:class:`blct.controller.Controller`, ``fallback="solver"``) is the
-  ``decide(state, velocity)`` callback;
+  controller (:class:`blct.controller.Controller`, ``fallback="solver"``) decides from
+  each team's measured state and velocities (:class:`blct.worlds.TeamDecisions`);
 * A* and RRT* as in the planar world (:func:`blct.experiments.methods.make_planner`, one
   untimed warm-up query, then :class:`~blct.baselines.tracking.PlannedController`: the
   plan followed by the shared tracker through the velocity-limit QP), the tracker reading
   the observation and lower-level context at the measured state
-  (:meth:`blct.sim.simulator.DQCTSim.observe_at`, the last executed command and the
-  measured velocities), as :class:`blct.physics.world.PlanarTeams` offers them.
+  (:meth:`~blct.physics.walking.episodes.WalkingTeams.observe`: the kinematic simulator's
+  ``observe_at`` with the last executed command and the measured velocities, as
+  :class:`blct.physics.world.PlanarTeams` offers them).
 
 Outcomes success / collision / fall / timeout (the walking world's rules), execution time,
 path length and planning time (the decisions' wall time plus the planners' query).
@@ -38,8 +39,9 @@ from typing import Any
 import numpy as np
 
 from blct import scenarios
-from blct.experiments.evaluate import EvalResult
-from blct.physics.walking.team import TeamWorldParams, WalkingTeam, run_episode
+from blct.physics.walking.episodes import WalkingTeams, walk
+from blct.physics.walking.team import TeamWorldParams
+from blct.worlds import EvalResult, TeamDecisions
 
 WORLD = "mujoco_walking"
 GIF_SCENARIO = "left"
@@ -58,16 +60,12 @@ def _cached(key: tuple, make: Callable[[], Any]) -> Any:
     return _CACHE[key]
 
 
-def planner_decide(method: str, layout: scenarios.Layout, team: WalkingTeam
-                   ) -> tuple[Callable[[np.ndarray, np.ndarray], np.ndarray], float, bool]:
-    """``(decide, query_s, planned)``: ``method`` plans ``layout`` (the planner warmed up
-    once per process, untimed) and ``decide(state, velocity)`` tracks the plan with the
-    shared tracker from the walking world's measured state (module docstring)."""
-    import torch
-
+def planned_controller(method: str, layout: scenarios.Layout) -> tuple[Any, float, bool]:
+    """``(controller, query_s, planned)``: ``method`` plans ``layout`` (the planner warmed up
+    once per process, untimed) and ``controller`` tracks the plan with the shared tracker,
+    from the observation at the walking world's measured state (module docstring)."""
     from blct.baselines.tracking import PlannedController
     from blct.experiments.methods import make_planner
-    from blct.sim.simulator import DQCTSim
 
     def warm() -> Any:
         planner = make_planner(method)
@@ -75,24 +73,7 @@ def planner_decide(method: str, layout: scenarios.Layout, team: WalkingTeam
         return planner
 
     planned = PlannedController(_cached(("planner", method), warm), [layout])
-    observer = DQCTSim(scenarios.stack([layout]), 1, planned.params, fixed_assignment=True,
-                       context="qp")
-    observer.reset(seed=0)
-    dt = observer.dtype
-    index = torch.zeros(1, dtype=torch.long)
-    omega = planned.params.lower.omega_payload_max
-    last = torch.zeros(1, 5, dtype=dt)
-
-    def decide(state: np.ndarray, velocity: np.ndarray) -> np.ndarray:
-        nonlocal last
-        st = torch.as_tensor(np.asarray(state, np.float64))[None].to(dt)
-        vel = torch.as_tensor(np.asarray(velocity, np.float64))[None].to(dt)
-        obs, ctx = observer.observe_at(st, last, index, vel)
-        z = planned(obs, ctx)[0].double().numpy()
-        last = torch.as_tensor(team.saturate(state, z, omega))[None].to(dt)  # as executed
-        return z
-
-    return decide, float(planned.planning_time[0]), bool(planned.plans[0].success)
+    return planned, float(planned.planning_time[0]), bool(planned.plans[0].success)
 
 
 def walk_instance(job: tuple) -> tuple[dict[str, Any], np.ndarray | None]:
@@ -102,8 +83,9 @@ def walk_instance(job: tuple) -> tuple[dict[str, Any], np.ndarray | None]:
     from blct.experiments.methods import LEARNED
 
     method, index, lay, checkpoint, params, fallback, record = job
-    team = WalkingTeam(lay.walls, lay.start, params)
+    world = WalkingTeams.on([lay], params)
     extra: dict[str, Any] = {}
+    controller: Any
     if method in LEARNED:
         from blct.controller import Controller
 
@@ -111,17 +93,15 @@ def walk_instance(job: tuple) -> tuple[dict[str, Any], np.ndarray | None]:
                        lambda: Controller.load(checkpoint, fallback=fallback))
         ctrl.set_map(lay)
         ctrl.reset()
-        decide, query = ctrl, 0.0
+        controller, query = TeamDecisions([ctrl]), 0.0
     else:
-        decide, query, ok = planner_decide(method, lay, team)
+        controller, query, ok = planned_controller(method, lay)
         extra = {"plan_success": ok, "query_time": query}
-    trace: list[dict] | None = [] if record else None
-    res = run_episode(team, decide, lay.goal, trace=trace)
+    (res,), result = walk(world, controller, record=record)
     res.planning_time += query
     row = {"index": int(index), "outcome": res.outcome, "solvable": bool(lay.solvable),
            "kinematic_success": None, **dataclasses.asdict(res), **extra}
-    states = None if trace is None else np.stack([t["state"] for t in trace] + [team.state()])
-    return row, states
+    return row, result.trajectories[0] if record else None
 
 
 def as_result(rows: Sequence[dict[str, Any]], scenario: str, solvable: np.ndarray
@@ -162,12 +142,12 @@ def run_walking_comparison(
     import torch
 
     from blct.experiments.compare import (
-        _clean,
         load_solvability,
         method_metrics,
         solvable_tags,
     )
     from blct.experiments.methods import LEARNED
+    from blct.experiments.run_eval import json_safe
     from blct.physics.render import episode_gif
     from blct.physics.table import resolve_runs, write_table_one
     from blct.physics.walking.evaluate import _kinematic_success, summary
@@ -253,7 +233,7 @@ def run_walking_comparison(
         "(planners: + query). RL and BLCT through the onboard controller "
         f"(blct.controller, fallback {fallback!r}), A* and RRT* through the shared tracker; "
         "every command from MuJoCo's measured state, at 10 Hz.\n\n", falls)
-    doc = _clean({
+    doc = json_safe({
         "world": WORLD, "params": dataclasses.asdict(params), "scenarios": scen,
         "split": split, "methods": list(methods),
         "instances": instances or scenarios.TEST_SET_SIZE, "threads": 1, "workers": workers,

@@ -1,4 +1,4 @@
-"""Two walking Go1s carrying the payload among a layout's walls, and their 10 Hz closed loop.
+"""Two walking Go1s carrying the payload among a layout's walls: the model and the team.
 
 The model (:func:`team_spec`): the floor, the walls of a :class:`~blct.scenarios.Layout` as
 static boxes, two Go1s (``r1_``, ``r2_``; :mod:`.model`) placed as the team's start state
@@ -10,34 +10,24 @@ roll about that line is a damped pendulum, not a free spin). Contacts: robots an
 collide with the walls (a contact is a collision), the payload does not touch the robots
 or the floor.
 
-The loop (:func:`run_episode`): every 0.1 s the team's state is measured from the physics
-(payload pose, the two headings, each robot's own-frame velocity over the last step), a
-``decide(state, velocity) -> command (5,)`` callable makes the team command
-(:class:`blct.controller.onboard.Controller` is one), the command is saturated to the robots'
-limits as the kinematic simulator does (:func:`blct.model.kinematics.saturate`) and split into
-each robot's own-frame (v_x, v_y, ω), which its trot controller follows until the next
-decision. An episode ends at the goal (payload centre within the tolerance), at the first
-collision, at a fall (a trunk lower than ``min_height`` or tilted more than ``max_tilt``)
-or at the time limit.
+:class:`WalkingTeam` is one team on one layout: its reset, measured state, collision test
+and the split of a team command into the robots' own-frame commands. Its 10 Hz closed
+loop is :mod:`.episodes`'.
 """
 
 from __future__ import annotations
 
 import math
-import time
-from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
 
-from blct.config import SimParams, TeamParams
+from blct.config import TeamParams
 from blct.model import kinematics
 from blct.physics import require_mujoco
 from blct.physics.walking.model import JointPD, add_floor, attach_robot
 from blct.physics.walking.trot import TrotParams
 from blct.physics.walking.world import WalkingWorld, read_state
-
-Decide = Callable[[np.ndarray, np.ndarray], np.ndarray]
 
 
 @dataclass(frozen=True)
@@ -114,34 +104,6 @@ def _yaw_quat(yaw: float) -> list[float]:
     return [math.cos(yaw / 2), 0.0, 0.0, math.sin(yaw / 2)]
 
 
-@dataclass
-class EpisodeResult:
-    """One walking episode: outcome flags, times (s), length (m) and diagnostics."""
-
-    success: bool
-    collision: bool
-    fall: bool
-    timeout: bool
-    execution_time: float
-    path_length: float
-    planning_time: float
-    steps: int
-    link_error_max: float  # largest ball-joint separation (m): how well the link held
-    wall_s: float  # wall-clock time of the whole episode
-    min_height: float
-    max_tilt: float
-    final_distance: float
-    touched: str = ""  # the body that touched a wall first (collisions)
-
-    @property
-    def outcome(self) -> str:
-        """``success`` / ``collision`` / ``fall`` / ``timeout``."""
-        for name in ("success", "collision", "fall"):
-            if getattr(self, name):
-                return name
-        return "timeout"
-
-
 class WalkingTeam:
     """The team's walking world for one layout (see the module docstring)."""
 
@@ -150,6 +112,7 @@ class WalkingTeam:
         mujoco = require_mujoco()
         self.params = params
         self.start = np.asarray(start, dtype=float)
+        self.walls = np.asarray(walls, dtype=float)
         self.model = team_spec(walls, start, params).compile()
         trot = params.trot or TrotParams(support_mass=TrotParams().support_mass
                                          + params.payload_mass / 2, kp=params.pd.kp)
@@ -229,75 +192,3 @@ class WalkingTeam:
         st = torch.as_tensor(state, dtype=torch.float64)[None]
         zz = torch.as_tensor(z, dtype=torch.float64)[None]
         return kinematics.saturate(st, zz, self.params.team, omega_payload_max)[0].numpy()
-
-
-def run_episode(team: WalkingTeam, decide: Decide, goal: np.ndarray,
-                sim: SimParams | None = None, trace: list[dict] | None = None
-                ) -> EpisodeResult:
-    """One closed-loop episode of ``decide`` in ``team`` towards ``goal (2,)`` (module doc).
-
-    ``sim`` gives the time limit, goal tolerance and payload turn-rate limit (SimParams()
-    by default); a ``trace`` list gets one dict per decision step: the state before it,
-    each robot's own-frame command ``(2, 3)`` and the velocity it then executed ``(2, 3)``.
-    """
-    sim = sim or SimParams()
-    p = team.params
-    team.reset()
-    team.touched = ""
-    world = team.world
-    ticks = max(1, round(p.decision_dt / world.control_dt))
-    dt = ticks * world.control_dt
-    state = team.state()
-    velocity = np.zeros((2, 3))
-    t = plan = length = 0.0
-    link = 0.0
-    lo, hi = math.inf, 0.0
-    steps = 0
-    collision = fall = success = False
-    t_wall = time.perf_counter()
-    goal = np.asarray(goal, dtype=float)
-    while t < sim.time_limit - 1e-9:
-        t0 = time.perf_counter()
-        z = np.asarray(decide(state, velocity), dtype=float).reshape(5)
-        plan += time.perf_counter() - t0
-        z = team.saturate(state, z, sim.lower.omega_payload_max)
-        cmds = team.robot_commands(state, z)
-        before = world.states()
-        for _ in range(ticks):
-            world.tick(cmds)
-            if not collision and team.in_collision():
-                collision = True
-            for s in world.states():
-                lo, hi = min(lo, float(s.pos[2])), max(hi, s.tilt)
-            link = max(link, team.link_error())
-        after = world.states()
-        for k in range(2):
-            velocity[k] = _own_velocity(before[k], after[k], dt)
-        new = team.state()
-        if trace is not None:
-            trace.append({"state": state, "command": cmds, "velocity": velocity.copy()})
-        length += float(np.hypot(*(new[:2] - state[:2])))
-        state = new
-        t += dt
-        steps += 1
-        fall = lo < p.min_height or hi > p.max_tilt
-        success = float(np.hypot(*(state[:2] - goal))) <= sim.goal_tolerance
-        if collision or fall or success:
-            break
-    success = success and not collision and not fall
-    return EpisodeResult(
-        success=success, collision=collision, fall=fall and not collision,
-        timeout=not (success or collision or fall), execution_time=t, path_length=length,
-        planning_time=plan, steps=steps, link_error_max=link,
-        wall_s=time.perf_counter() - t_wall, min_height=lo, max_tilt=hi,
-        final_distance=float(np.hypot(*(state[:2] - goal))),
-        touched=team.touched if collision else "")
-
-
-def _own_velocity(s0, s1, dt: float) -> np.ndarray:
-    """Own-frame (v_x, v_y, ω) of a robot over a step, from its poses at both ends."""
-    d = s1.pos[:2] - s0.pos[:2]
-    c, s = math.cos(s0.yaw), math.sin(s0.yaw)
-    dyaw = (s1.yaw - s0.yaw + math.pi) % (2 * math.pi) - math.pi
-    return np.array([(c * d[0] + s * d[1]) / dt, (-s * d[0] + c * d[1]) / dt, dyaw / dt])
-
