@@ -1,12 +1,25 @@
-"""Parameters of the DQCT team, the lower level and the reward, validated on construction."""
+"""Parameters of the DQCT team, the lower level and the reward, validated on construction;
+the simulator parameters of a run config (:func:`sim_params`) and the same parameters in
+another locomotion world (:func:`world_params`), read alike by the onboard controller and
+the experiments.
+
+A *locomotion world* is the model the commands are executed through: a preset name of
+:mod:`blct.model.locomotion` (``"ideal"``, ``"go1"``, ``"go1_rough"``, ``"go1_walking"``)
+or a :class:`~blct.model.locomotion.LocomotionParams`. (The simulators a team runs in —
+kinematic, planar MuJoCo, walking — are :class:`blct.worlds.World`.)
+"""
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import asdict, dataclass, field, fields
 from typing import Any
 
-from blct.model.locomotion import LocomotionParams
+from blct.model.locomotion import LocomotionParams, preset
+
+#: a locomotion world: a preset name (str) or a LocomotionParams
+LocomotionWorld = Any
 
 
 def _positive(obj: Any, *names: str) -> None:
@@ -220,3 +233,28 @@ class SimParams:
         out = asdict(self)
         out["locomotion"] = self.locomotion.to_dict()
         return out
+
+
+def sim_params(cfg: dict[str, Any]) -> SimParams:
+    """The simulator parameters of run config ``cfg`` (its ``sim`` block)."""
+    return SimParams.from_dict(cfg.get("sim") or {})
+
+
+def world_name(world: LocomotionWorld) -> str:
+    """A locomotion world's preset name, or ``"custom"``."""
+    return world if isinstance(world, str) else "custom"
+
+
+def world_params(params: SimParams, world: LocomotionWorld) -> SimParams:
+    """``params`` with its locomotion replaced by ``world`` (and the plain tracking lag /
+    noise of ``sim.tracking_*`` cleared: the world defines the whole locomotion)."""
+    loco = preset(world) if isinstance(world, str) else world
+    if not isinstance(loco, LocomotionParams):
+        raise TypeError(f"a world is a preset name or a LocomotionParams, got {world!r}")
+    return dataclasses.replace(params, tracking_tau=0.0, tracking_noise=0.0, locomotion=loco)
+
+
+def is_ideal(world: LocomotionWorld) -> bool:
+    """Whether ``world`` executes commands exactly."""
+    loco = preset(world) if isinstance(world, str) else world
+    return bool(loco == preset("ideal"))

@@ -14,10 +14,10 @@ import torch
 
 from blct import scenarios
 from blct.checkpoint import load_checkpoint, save_checkpoint
+from blct.config import sim_params
 from blct.experiments.build import build_policy, evaluation_ppo, make_eval_sim, ppo_config
 from blct.experiments.job import compose
 from blct.sim.simulator import DQCTSim
-from blct.worlds import sim_params
 
 # Every world spelled out in full (the configuration's defaults may change)
 IDEAL = ["locomotion=ideal", "sim.lower.predict_lag=false", "sim.lower.tube=0.0"]

@@ -14,7 +14,6 @@ import numpy as np
 import pytest
 
 from blct import scenarios as S
-from blct.experiments.evaluate import EvalResult
 from blct.experiments.paper import PAPER_TABLE_I, SCENARIO_ORDER
 from blct.experiments.solvability import load_solvability, solvable_tags, write_solvability
 from blct.experiments.tables import (
@@ -25,6 +24,7 @@ from blct.experiments.tables import (
     success_markdown,
     timing_markdown,
 )
+from blct.worlds import EvalResult
 
 
 def _result(scenario, success, execution, length, planning, solvable, collision=None):

@@ -117,8 +117,8 @@ def test_an_episode_through_the_controller_is_the_training_paths(ckpts, world, b
     takes the training-time path's commands step by step, and the last command it keeps is
     the simulator's (the executed one, saturated to the limits without a lower level)."""
     from blct.checkpoint import load_checkpoint
+    from blct.config import sim_params
     from blct.experiments.build import evaluation_ppo
-    from blct.worlds import sim_params
     from tests.controller_cases import sim_at
 
     blob = load_checkpoint(ckpts[world])
@@ -151,8 +151,8 @@ def test_uncertified_solves_stop_or_take_the_training_solver(ckpts, rollouts):
     infeasible: the controller stops there (zeros), or with fallback="solver" returns the
     training-time solver's (relaxed) command, so it equals the training path everywhere."""
     from blct.checkpoint import load_checkpoint
+    from blct.config import sim_params
     from blct.experiments.build import evaluation_ppo
-    from blct.worlds import sim_params
     from tests.controller_cases import sim_at
 
     r = rollouts["go1_robust"]
@@ -265,8 +265,8 @@ def test_a_lower_level_option_it_does_not_implement_is_refused(monkeypatch):
     import dataclasses
 
     from blct import config
+    from blct.config import sim_params
     from blct.controller.controller import _check_lower_supported
-    from blct.worlds import sim_params
 
     @dataclasses.dataclass(frozen=True)
     class Lower(config.LowerParams):

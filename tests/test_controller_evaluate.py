@@ -11,12 +11,12 @@ import pytest
 
 from blct import scenarios
 from blct.checkpoint import load_checkpoint
+from blct.config import sim_params
 from blct.controller.controller import Controller
 from blct.controller.evaluation import EvaluateController, evaluate_controller
 from blct.experiments import compare
 from blct.experiments.build import evaluation_ppo
 from blct.experiments.evaluate import evaluate, policy_controller
-from blct.worlds import sim_params
 from tests.controller_cases import GO1_ROBUST, make_checkpoint
 
 

@@ -122,10 +122,10 @@ def test_table1_runs_learned_methods_in_the_ideal_world(run_dir: Path):
     import numpy as np
 
     from blct import scenarios
+    from blct.config import world_params
     from blct.experiments.evaluate import evaluate, policy_controller
     from blct.experiments.methods import run_policy
     from blct.model.locomotion import preset
-    from blct.worlds import world_params
 
     ckpt = run_dir / "checkpoints" / "best.pt"
     layouts = scenarios.test_set("left")[:3]

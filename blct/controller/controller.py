@@ -58,7 +58,7 @@ import torch
 
 from bilevel.qp.certify import CERTIFY_TOL
 from bilevel.qp.options import NativeOptions
-from blct.config import SimParams
+from blct.config import SimParams, sim_params, world_params
 from blct.controller.actor import Actor, read_checkpoint
 from blct.controller.errors import ControllerError
 from blct.controller.kernels import (
@@ -98,7 +98,6 @@ from blct.lower import robust as robust_lower
 from blct.lower.modes import lower_context, policy_mode
 from blct.lower.qp import check_reach, objective_matrix
 from blct.sim import observation as obs_layout
-from blct.worlds import sim_params, world_params
 
 BACKENDS = ("numpy", "onnx", "torch")
 FALLBACKS = ("stop", "solver")
@@ -200,7 +199,7 @@ class Controller:
         locomotion preset, robust lower level) and observation normaliser. ``world`` (a
         locomotion preset name or ``LocomotionParams``) replaces the stored world, so the
         robust lower level predicts that world's lag
-        (:func:`blct.worlds.world_params`); the policy is unchanged."""
+        (:func:`blct.config.world_params`); the policy is unchanged."""
         cfg, actor, obs_rms = read_checkpoint(run_or_checkpoint)
         if lower_context(cfg["lower"]) != "qp":
             raise ControllerError(f"{run_or_checkpoint}: lower={cfg['lower']['name']} (the "

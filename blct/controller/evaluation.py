@@ -11,12 +11,11 @@ from typing import Any
 import numpy as np
 import torch
 
-from blct.config import SimParams
+from blct.config import SimParams, sim_params
 from blct.controller.actor import Actor, actor_from_state
 from blct.controller.controller import Controller, _check_lower_supported
 from blct.controller.errors import ControllerError
 from blct.lower.modes import lower_context, policy_mode
-from blct.worlds import sim_params
 
 
 class EvaluateController:

@@ -38,7 +38,7 @@ bounds), :mod:`.pools` (the cached instance pools, parameters) and :mod:`.helper
 """
 
 from blct.envs.bounds import observation_bounds
-from blct.envs.pools import SPLITS, make_pool, sim_params
+from blct.envs.pools import SPLITS, env_params, make_pool
 from blct.envs.projector import LowerLevelProjector
 from blct.envs.single import DQCTEnv
 from blct.envs.vector import DQCTVectorEnv
@@ -50,5 +50,5 @@ __all__ = [
     "LowerLevelProjector",
     "make_pool",
     "observation_bounds",
-    "sim_params",
+    "env_params",
 ]

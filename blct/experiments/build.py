@@ -17,12 +17,11 @@ from bilevel.rl.config import PPOConfig
 from bilevel.rl.ppo import PPO
 from blct import scenarios
 from blct.checkpoint import restore
-from blct.config import SimParams
+from blct.config import SimParams, sim_params
 from blct.experiments.run_config import PPO_TRAIN_FIELDS
 from blct.lower.modes import lower_context, policy_mode
 from blct.lower.qp import DQCTLowerLevel
 from blct.sim.simulator import DQCTSim
-from blct.worlds import sim_params
 
 __all__ = ["VALIDATION_SEED", "seed_everything", "build_lower", "build_policy", "ppo_config",
            "make_training_sim", "training_pool", "validation_set", "make_eval_sim",

@@ -57,7 +57,7 @@ from blct import scenarios
 from blct.baselines import AStarConfig, RRTStarConfig
 from blct.config import SimParams
 from blct.experiments.checkpoints import _print, ensure_checkpoint
-from blct.experiments.evaluate import EvalResult, evaluate, policy_controller
+from blct.experiments.evaluate import evaluate, policy_controller
 from blct.experiments.methods import (
     planning_time_alone,
     run_planner,
@@ -73,6 +73,7 @@ from blct.experiments.paper import (
     _order,
 )
 from blct.experiments.plots import box_plots
+from blct.experiments.run_eval import json_safe
 from blct.experiments.solvability import load_solvability, solvable_tags
 from blct.experiments.tables import (
     csv_table,
@@ -82,6 +83,7 @@ from blct.experiments.tables import (
     success_markdown,
     timing_markdown,
 )
+from blct.worlds import EvalResult
 
 __all__ = ["episode_gif", "run_comparison"]
 
@@ -282,7 +284,7 @@ def run_comparison(
     if worlds:
         summary["worlds"] = _world_tables(scen, methods, extra, out, worlds, splits,
                                           noise_seeds, instances, log)
-    summary = _clean(summary)
+    summary = json_safe(summary)
     (out / "summary.json").write_text(json.dumps(summary, indent=1))
     return summary
 
@@ -318,16 +320,3 @@ def _planning_alone(result: EvalResult, alone: np.ndarray | None) -> EvalResult:
     import dataclasses
 
     return dataclasses.replace(result, planning_time=np.asarray(alone, float))
-
-
-def _clean(x: Any) -> Any:
-    """JSON-ready copy: numpy scalars to Python, NaN and ±inf to ``None``."""
-    if isinstance(x, Mapping):
-        return {str(k): _clean(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [_clean(v) for v in x]
-    if isinstance(x, (np.floating, np.integer, np.bool_)):
-        x = x.item()
-    if isinstance(x, float) and not math.isfinite(x):
-        return None
-    return x

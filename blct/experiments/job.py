@@ -17,11 +17,11 @@ from typing import Any, cast
 import yaml
 
 from blct.checkpoint import CheckpointError, load_checkpoint
+from blct.config import sim_params
 from blct.experiments.build import build_lower, evaluation_ppo
 from blct.experiments.run_config import ConfigError, overridden_keys, resume_config, validate
 from blct.experiments.run_eval import json_safe, run_evaluation
 from blct.experiments.train import train
-from blct.worlds import sim_params
 
 CONFIG_MODULE = "blct.conf"
 

@@ -33,12 +33,12 @@ from blct.baselines import (
 )
 from blct.baselines.paths import PlanResult
 from blct.checkpoint import load_checkpoint
-from blct.config import SimParams
+from blct.config import SimParams, sim_params, world_params
 from blct.experiments.build import evaluation_ppo
-from blct.experiments.evaluate import Controller, EvalResult, evaluate, policy_controller
+from blct.experiments.evaluate import evaluate, policy_controller
 from blct.experiments.paper import LABELS
 from blct.lower.modes import policy_mode
-from blct.worlds import sim_params, world_params
+from blct.worlds import Controller, EvalResult
 
 METHODS = ("astar", "rrtstar", "rl", "blct")
 LEARNED = ("rl", "blct")

@@ -22,9 +22,10 @@ from typing import Any
 import numpy as np
 
 from blct import scenarios
-from blct.config import SimParams
-from blct.experiments.evaluate import Controller, EvalResult, evaluate
-from blct.worlds import World, is_ideal, world_name, world_params
+from blct.config import LocomotionWorld as World
+from blct.config import SimParams, is_ideal, world_name, world_params
+from blct.experiments.evaluate import evaluate
+from blct.worlds import Controller, EvalResult
 
 SUBSETS = ("wide", "reconfigure", "narrow")
 
