@@ -57,7 +57,7 @@ def bench(run_dir: Path, actions: int = 400) -> dict[str, object]:
 
 
 def default_config(task: str, num_envs: int = 16) -> dict[str, Any]:
-    """The default configuration (``acrl/conf``) for ``task`` with ``num_envs`` envs."""
+    """The default configuration (``configs/acrl``) for ``task`` with ``num_envs`` envs."""
     from hydra import compose, initialize_config_module
     from omegaconf import OmegaConf
 

@@ -56,7 +56,7 @@ F64 = torch.float64
 def nls_config() -> dict:
     from omegaconf import OmegaConf
 
-    return OmegaConf.to_container(OmegaConf.load(ROOT / "blct" / "conf" / "lower" / "nls.yaml"))
+    return OmegaConf.to_container(OmegaConf.load(ROOT / "configs" / "dqct" / "lower" / "nls.yaml"))
 
 
 def states(n: int, scenario: str, steps: int, seed: int) -> tuple[DQCTSim, dict, dict]:

@@ -171,8 +171,9 @@ class SimParams:
                              f"{type(self.locomotion).__name__}")
         if self.tracking and self.locomotion.active:
             raise ValueError(
-                "set either the locomotion model (sim.locomotion, e.g. locomotion=go1) or "
-                "the plain tracking model (sim.tracking_tau / sim.tracking_noise), not both: "
+                "set either the locomotion model (sim.locomotion, e.g. locomotion=go1, the "
+                "default) or the plain tracking model (locomotion=ideal with sim.tracking_tau "
+                "/ sim.tracking_noise), not both: "
                 f"got tracking_tau={self.tracking_tau}, tracking_noise={self.tracking_noise} "
                 "with an active locomotion model")
         for name in ("payload_rays", "robot_rays"):
@@ -216,7 +217,7 @@ class SimParams:
         return cls(**kwargs)
 
     def to_dict(self) -> dict[str, Any]:
-        """Plain values (tuples as lists), as ``blct/conf/sim/default.yaml`` holds them."""
+        """Plain values (tuples as lists), as ``configs/dqct/sim/default.yaml`` holds them."""
         out = asdict(self)
         out["locomotion"] = self.locomotion.to_dict()
         return out

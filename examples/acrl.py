@@ -6,8 +6,8 @@
     python examples/acrl.py task=hc_o mode=implicit_penalty projection_coef=0.1
     python examples/acrl.py task=hc_o task.formulation=auxiliary   # 6 auxiliary variables
 
-The configuration is ``acrl/conf``; the job is :func:`acrl.train.run`. This script only
-wires Hydra's command line to it.
+The configuration is ``configs/acrl`` (the package ``acrl.conf``); the job is
+:func:`acrl.train.run`. This script only wires Hydra's command line to it.
 """
 
 from __future__ import annotations

@@ -4,11 +4,13 @@
     python examples/dqct.py +scenario=left lower.gradient=implicit     # ablation
     python examples/dqct.py +scenario=left lower=none                  # plain RL
     python examples/dqct.py +scenario=left lower=nls                   # NLS lower level (theseus)
-    python examples/dqct.py +scenario=left sim.tracking_tau=0.2        # any SimParams field
+    python examples/dqct.py +scenario=left sim.reward.progress=5       # any SimParams field
+    python examples/dqct.py +scenario=left locomotion=ideal sim.tracking_tau=0.2  # plain lag
     python examples/dqct.py resume=runs/left/qp-detached/<time>        # the run's own config
     python examples/dqct.py +scenario=left mode=eval checkpoint=<run>/checkpoints/best.pt
 
-The configuration is the package's (``blct/conf``); the job is :func:`blct.experiments.job.run_job`.
+The configuration is ``configs/dqct`` (the package ``blct.conf``); the job is
+:func:`blct.experiments.job.run_job`.
 This script only wires Hydra's command line to it.
 """
 
@@ -28,7 +30,7 @@ import hydra
 from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig, OmegaConf
 
-from blct.experiments.job import format_summary, legacy_overrides, run_job
+from blct.experiments.job import format_summary, run_job
 from blct.experiments.run_config import ConfigError, unknown_command_line_keys
 from blct.experiments.train import CheckpointError
 
@@ -63,7 +65,6 @@ def _drop_if_unused(hydra_dir: Path, cfg: dict) -> None:
 
 
 if __name__ == "__main__":
-    sys.argv[1:] = legacy_overrides(sys.argv[1:])
     if (unknown := unknown_command_line_keys(sys.argv[1:])) is not None:
         print(f"error: {unknown}", file=sys.stderr)
         sys.exit(2)

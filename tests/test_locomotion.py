@@ -25,7 +25,7 @@ from blct.model.kinematics import integrate, payload_frame_velocities, payload_t
 from blct.model.locomotion import N_STEP_PARAMS, PRESETS, STEP_PARAMS, LocomotionParams, preset
 from blct.sim.simulator import LOCOMOTION_FIELDS, DQCTSim
 
-CONF = Path(__file__).resolve().parent.parent / "blct" / "conf"
+CONF = Path(__file__).resolve().parent.parent / "configs" / "dqct"
 POOL = scenarios.stack(scenarios.training_pool("left", 3))
 DT = 0.1
 L = SimParams().team.link_length
@@ -147,7 +147,8 @@ def test_locomotion_group_composes_and_overrides():
     assert SimParams.from_dict(walking["sim"]).locomotion == preset("go1_walking")
     validate(walking)
     # the plain tracking model still composes alone, and is refused beside a preset
-    assert SimParams.from_dict(compose([*base, "sim.tracking_tau=0.2"])["sim"]).tracking
+    assert SimParams.from_dict(compose([*base, "locomotion=ideal", "sim.tracking_tau=0.2"])
+                               ["sim"]).tracking
     with pytest.raises(ConfigError, match="not both"):
         validate(compose([*base, "locomotion=go1", "sim.tracking_noise=0.1"]))
 

@@ -5,6 +5,7 @@ distribution ``bilevel`` is the library: its core dependencies are the library's
 
 from __future__ import annotations
 
+import json
 import os
 import shutil
 import subprocess
@@ -31,7 +32,10 @@ def wheel(tmp_path_factory) -> Path:
                            capture_output=True, text=True, check=True).stdout.split()
     src = tmp / "src"
     for name in files:
-        if (ROOT / name).is_file():
+        if (ROOT / name).is_symlink():  # blct/conf, acrl/conf -> configs/...
+            (src / name).parent.mkdir(parents=True, exist_ok=True)
+            (src / name).symlink_to(os.readlink(ROOT / name))
+        elif (ROOT / name).is_file():
             (src / name).parent.mkdir(parents=True, exist_ok=True)
             shutil.copy2(ROOT / name, src / name)
     res = subprocess.run([sys.executable, "-m", "pip", "wheel", "-q", "--no-deps",
@@ -41,26 +45,52 @@ def wheel(tmp_path_factory) -> Path:
     return next((tmp / "dist").glob("*.whl"))
 
 
+def test_configs_is_the_one_source_of_the_configuration():
+    """The files users edit are configs/dqct and configs/acrl; the packages' conf folders
+    are links to them, not copies."""
+    for pkg, folder in (("blct", "dqct"), ("acrl", "acrl")):
+        link = ROOT / pkg / "conf"
+        assert link.is_symlink() and link.resolve() == (ROOT / "configs" / folder).resolve()
+    assert (ROOT / "configs" / "dqct" / "dqct.yaml").is_file()
+    assert (ROOT / "configs" / "acrl" / "acrl.yaml").is_file()
+
+
 def test_wheel_carries_the_configuration(wheel: Path):
     names = set(zipfile.ZipFile(wheel).namelist())
+    configs = sorted(p.relative_to(ROOT / "configs").as_posix()
+                     for p in (ROOT / "configs").rglob("*") if p.is_file())
+    shipped = {"dqct": "blct/conf", "acrl": "acrl/conf"}
+    for rel in configs:
+        top, _, rest = rel.partition("/")
+        if top in shipped:  # every configuration file, under its package's name
+            assert f"{shipped[top]}/{rest}" in names, rel
     for name in ("blct/conf/dqct.yaml", "blct/conf/sim/default.yaml",
-                 "blct/conf/train/default.yaml", "blct/conf/lower/qp.yaml",
-                 "blct/conf/scenario/left.yaml", "blct/data/solvability.json",
-                 "bilevel/py.typed", "blct/py.typed"):
+                 "blct/conf/locomotion/go1.yaml", "acrl/conf/task/hc_o.yaml",
+                 "blct/data/solvability.json", "bilevel/py.typed", "blct/py.typed"):
         assert name in names, name
     assert not any(n.startswith(("examples/", "tests/", "configs/")) for n in names)
 
 
-def test_installed_copy_composes_and_resolves_paths_from_the_working_directory(
-    wheel: Path, tmp_path: Path
-):
-    target = tmp_path / "site"
+@pytest.fixture(scope="module")
+def installed(wheel: Path, tmp_path_factory) -> Path:
+    """The wheel installed (without its dependencies, which this venv has) into a folder
+    that is put first on ``PYTHONPATH``."""
+    target = tmp_path_factory.mktemp("installed") / "site"
     res = subprocess.run([sys.executable, "-m", "pip", "install", "-q", "--no-deps",
                           "--target", str(target), str(wheel)], capture_output=True, text=True)
     assert res.returncode == 0, res.stderr[-2000:]
+    assert not (target / "blct" / "conf").is_symlink()  # real files in the installed copy
+    return target
+
+
+def test_installed_copy_composes_and_resolves_paths_from_the_working_directory(
+    installed: Path, tmp_path: Path
+):
+    target = installed
     code = (
-        "import blct, blct.experiments.job, blct.experiments.compare, pathlib;"
+        "import blct, blct.conf, blct.experiments.job, blct.experiments.compare, pathlib;"
         f"assert pathlib.Path(blct.__file__).is_relative_to({str(target)!r}), blct.__file__;"
+        f"assert pathlib.Path(blct.conf.__file__).is_relative_to({str(target)!r});"
         "c = blct.experiments.job.compose(['+scenario=left', 'train=smoke']);"
         "assert c['train']['total_steps'] == 1024 and c['scenario']['name'] == 'left';"
         "print(blct.experiments.compare.ensure_checkpoint('blct', 'left', 'mine.pt',"
@@ -72,6 +102,28 @@ def test_installed_copy_composes_and_resolves_paths_from_the_working_directory(
                          capture_output=True, text=True)
     assert res.returncode == 0, res.stderr[-2000:]
     assert res.stdout.strip() == "mine.pt"  # relative to the working directory
+
+
+@pytest.mark.slow  # the installed copy compiles its numba kernels afresh (its own cache)
+def test_installed_copy_trains_and_evaluates_a_composed_config(installed: Path, tmp_path: Path):
+    code = textwrap.dedent("""
+        import json, pathlib, sys
+        import blct
+        from blct.experiments.job import compose, run_job
+        cfg = compose(["+scenario=left", "train=smoke", "train.total_steps=256",
+                       "train.val_instances=1", "scenario.pool_size=2", "eval.instances=2",
+                       "eval.worlds=[ideal]", "eval.splits=[standard]", "eval.gif=false"])
+        out = run_job(cfg, pathlib.Path("run"))
+        assert pathlib.Path(blct.__file__).is_relative_to(sys.argv[1]), blct.__file__
+        print(json.dumps({"instances": out["eval"]["instances"], "run_dir": out["run_dir"]}))
+    """)
+    env = {**os.environ, "PYTHONPATH": str(installed)}
+    res = subprocess.run([sys.executable, "-c", code, str(installed)], cwd=tmp_path, env=env,
+                         capture_output=True, text=True, timeout=900)
+    assert res.returncode == 0, res.stderr[-3000:]
+    assert json.loads(res.stdout.strip().splitlines()[-1]) == {"instances": 2, "run_dir": "run"}
+    for name in ("config.yaml", "metrics.csv", "eval.json", "checkpoints/last.pt"):
+        assert (tmp_path / "run" / name).is_file(), name
 
 
 def test_packages_never_reach_for_the_repository():

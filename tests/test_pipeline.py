@@ -99,7 +99,7 @@ def test_bad_config_values_fail_clearly(tmp_path: Path):
                f"hydra.run.dir={tmp_path / 'w'}", cwd=tmp_path)
     assert res.returncode != 0
     assert "lower.gradient" in res.stderr
-    res = dqct("+scenario=left", *SMOKE, "+sim.dt=-1", f"hydra.run.dir={tmp_path / 'v'}",
+    res = dqct("+scenario=left", *SMOKE, "sim.dt=-1", f"hydra.run.dir={tmp_path / 'v'}",
                cwd=tmp_path)
     assert res.returncode != 0
     assert "dt" in res.stderr

@@ -14,7 +14,7 @@ import yaml
 
 from bilevel.rl.ppo import PPOConfig
 from blct.config import SimParams
-from blct.experiments.job import compose, legacy_overrides
+from blct.experiments.job import compose
 from blct.experiments.run_config import (
     LOWER_CONFIGS,
     PPO_TRAIN_FIELDS,
@@ -25,7 +25,7 @@ from blct.experiments.run_config import (
 )
 from blct.experiments.train import json_safe, ppo_config, write_json
 
-CONF = Path(__file__).resolve().parent.parent / "blct" / "conf"
+CONF = Path(__file__).resolve().parent.parent / "configs" / "dqct"
 BASE = ["+scenario=left", "train=smoke"]
 
 
@@ -84,26 +84,30 @@ def test_every_ppo_field_is_in_the_train_configs(preset: str):
 
 
 def test_sim_fields_are_set_without_plus():
-    cfg = compose([*BASE, "sim.tracking_tau=0.2", "sim.reward.progress=5"])
+    cfg = compose([*BASE, "locomotion=ideal", "sim.tracking_tau=0.2", "sim.reward.progress=5"])
     params = SimParams.from_dict(cfg["sim"])
     assert params.tracking_tau == 0.2 and params.reward.progress == 5
-    # the form documented before every key existed still works
-    cfg = compose(legacy_overrides([*BASE, "+sim.tracking_noise=0.1"]))
-    assert SimParams.from_dict(cfg["sim"]).tracking_noise == 0.1
-    validate(cfg)
+    # the form used before every key existed is no longer rewritten: Hydra refuses it
+    from hydra.errors import ConfigCompositionException
+
+    with pytest.raises(ConfigCompositionException, match="tracking_noise"):
+        compose([*BASE, "+sim.tracking_noise=0.1"])
 
 
-def test_plain_tracking_replaces_the_default_training_world():
-    """The default run trains under the go1 preset; sim.tracking_* alone keeps its
-    documented meaning (plain lag / noise in an otherwise exact world)."""
+def test_plain_tracking_is_asked_for_with_the_ideal_world():
+    """The default run trains under the go1 preset; the plain tracking model (lag / noise in
+    an otherwise exact world) is ``locomotion=ideal sim.tracking_*``. A command line is
+    taken as written: ``sim.tracking_*`` alone asks for both models and is refused."""
     from blct.model.locomotion import preset
 
     assert SimParams.from_dict(compose(BASE)["sim"]).locomotion == preset("go1")
-    params = SimParams.from_dict(compose([*BASE, "sim.tracking_noise=0.1"])["sim"])
+    cfg = compose([*BASE, "locomotion=ideal", "sim.tracking_noise=0.1"])
+    params = SimParams.from_dict(cfg["sim"])
     assert params.tracking_noise == 0.1 and params.locomotion == preset("ideal")
-    both = compose([*BASE, "locomotion=go1", "sim.tracking_tau=0.2"])
-    with pytest.raises(ValueError, match="not both"):
-        SimParams.from_dict(both["sim"])
+    for both in ([*BASE, "sim.tracking_noise=0.1"],
+                 [*BASE, "locomotion=go1", "sim.tracking_tau=0.2"]):
+        with pytest.raises(ConfigError, match="locomotion=ideal.*not both"):
+            validate(compose(both))
 
 
 def test_train_fields_once_hidden_from_hydra_are_settable():

@@ -42,7 +42,7 @@ from blct.sim.simulator import DQCTSim  # noqa: E402
 torch.set_num_threads(1)
 F64 = torch.float64
 NLS_CONFIG = OmegaConf.to_container(OmegaConf.load(
-    Path(__file__).resolve().parent.parent / "blct" / "conf" / "lower" / "nls.yaml"))
+    Path(__file__).resolve().parent.parent / "configs" / "dqct" / "lower" / "nls.yaml"))
 
 
 def random_qp(batch: int, n: int = 5, m: int = 12, seed: int = 0, margin: float | None = 0.5):

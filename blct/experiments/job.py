@@ -1,10 +1,10 @@
 """The job of ``examples/dqct.py``: validate, (re)train or load, evaluate, write the run folder.
 
 Callable in-process (``blct.experiments.compare`` trains missing checkpoints through it), so
-neither the
-library nor an installed copy ever needs the repository's ``examples/`` folder. The Hydra
-configuration it is given lives in the package (``blct/conf``); :func:`compose` builds one
-without a command line.
+neither the library nor an installed copy ever needs the repository's ``examples/`` folder.
+The Hydra configuration is the package ``blct.conf``: the repository's ``configs/dqct``
+(``blct/conf`` links there; the wheel ships the files in ``blct/conf``). :func:`compose`
+builds one without a command line.
 """
 
 from __future__ import annotations
@@ -38,32 +38,10 @@ def compose(overrides: Sequence[str] = ()) -> dict[str, Any]:
     from omegaconf import OmegaConf
 
     with initialize_config_module(CONFIG_MODULE, version_base=None):
-        cfg = hydra_compose("dqct", overrides=list(legacy_overrides(overrides)))
+        cfg = hydra_compose("dqct", overrides=list(overrides))
     plain = cast(dict[str, Any], OmegaConf.to_container(cfg, resolve=True))  # a mapping config
     plain.pop("hydra", None)
     return plain
-
-
-#: The plain tracking model's keys (lag and white noise, DESIGN §7).
-TRACKING_KEYS = ("sim.tracking_tau", "sim.tracking_noise")
-
-
-def legacy_overrides(overrides: Sequence[str]) -> list[str]:
-    """Command-line forms documented before today's defaults, with their old meaning.
-
-    * ``+sim.x=v`` (the form while ``sim`` was an empty node) becomes ``++sim.x=v``: every
-      ``sim`` key now exists, where a plain ``+`` would be refused by Hydra.
-    * ``sim.tracking_tau`` / ``sim.tracking_noise`` set without a ``locomotion=`` choice
-      select the plain tracking model *instead of* the default training world (the
-      ``go1`` preset), i.e. ``locomotion=ideal`` is added; with an explicit
-      ``locomotion=`` both models are asked for, which the simulator refuses.
-    """
-    out = ["+" + o if o.startswith("+sim.") else o for o in overrides]
-    keys = [o.lstrip("+").partition("=")[0] for o in out]
-    if any(k in TRACKING_KEYS for k in keys) and not any(
-            k == "locomotion" or k.startswith("locomotion.") for k in keys):
-        out.append("locomotion=ideal")
-    return out
 
 
 def resume_folder(resume: str | Path) -> Path:

@@ -55,7 +55,7 @@ LOWER_GRADIENTS = ("detached", "straight_through", "implicit")
 
 @dataclass(frozen=True)
 class NoLowerConfig:
-    """``lower=none`` (blct/conf/lower/none.yaml): the plain-RL baseline, no projection."""
+    """``lower=none`` (configs/dqct/lower/none.yaml): the plain-RL baseline, no projection."""
 
     name: str = "none"
     gradient: str = "none"
@@ -65,7 +65,7 @@ class NoLowerConfig:
 
 @dataclass(frozen=True)
 class QPLowerConfig:
-    """``lower=qp`` (blct/conf/lower/qp.yaml): the QP projection through bilevel.QPLayer."""
+    """``lower=qp`` (configs/dqct/lower/qp.yaml): the QP projection through bilevel.QPLayer."""
 
     name: str = "qp"
     gradient: str = "detached"
@@ -91,7 +91,7 @@ class NLSSolverConfig:
 
 @dataclass(frozen=True)
 class NLSLowerConfig:
-    """``lower=nls`` (blct/conf/lower/nls.yaml): nonlinear least squares through theseus."""
+    """``lower=nls`` (configs/dqct/lower/nls.yaml): nonlinear least squares through theseus."""
 
     name: str = "nls"
     gradient: str = "detached"

@@ -1,8 +1,9 @@
 # blct.config.SimParams, every field (tests/test_run_config.py checks this file against the
 # dataclass; regenerate it from SimParams().to_dict()). Override any of them on the command
-# line, e.g. sim.tracking_tau=0.2 sim.reward.progress=5 sim.locomotion.tau=[0.3,0.3,0.3]
-# (no + needed). The locomotion model's presets are the config group blct/conf/locomotion
-# (locomotion=go1); sim.locomotion below is the ideal one.
+# line, e.g. sim.reward.progress=5 sim.locomotion.tau=[0.3,0.3,0.3] (no + needed). The
+# locomotion model's presets are the config group configs/dqct/locomotion (locomotion=go1,
+# the default); sim.locomotion below is the ideal one. The plain tracking model
+# (sim.tracking_tau, sim.tracking_noise) goes with locomotion=ideal.
 dt: 0.1
 time_limit: 30.0
 goal_tolerance: 0.2
