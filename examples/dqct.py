@@ -10,7 +10,8 @@
     python examples/dqct.py +scenario=left mode=eval checkpoint=<run>/checkpoints/best.pt
 
 The configuration is ``configs/dqct`` (the package ``blct.conf``); the job is
-:func:`blct.experiments.job.run_job`.
+:func:`blct.experiments.job.run_job`, which logs (to the console and the run folder's
+``dqct.log``) the run folder first, then the progress and the evaluation summary.
 This script only wires Hydra's command line to it.
 """
 
@@ -30,7 +31,7 @@ import hydra
 from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig, OmegaConf
 
-from blct.experiments.job import format_summary, run_job
+from blct.experiments.job import run_job
 from blct.experiments.run_config import ConfigError, unknown_command_line_keys
 from blct.experiments.train import CheckpointError
 
@@ -41,7 +42,7 @@ def main(cfg: DictConfig) -> None:
     overrides = list(HydraConfig.get().overrides.task)
     plain = OmegaConf.to_container(cfg, resolve=True)
     try:
-        out = run_job(plain, hydra_dir, overrides)
+        run_job(plain, hydra_dir, overrides)
     except ConfigError as exc:
         print(f"error: {exc}", file=sys.stderr)
         sys.exit(2)
@@ -50,9 +51,6 @@ def main(cfg: DictConfig) -> None:
         sys.exit(1)
     finally:
         _drop_if_unused(hydra_dir, plain)
-    if out["eval"] is not None:
-        print(format_summary(out["eval"]))
-    print(f"run folder: {out['run_dir']}")
 
 
 def _drop_if_unused(hydra_dir: Path, cfg: dict) -> None:

@@ -32,7 +32,45 @@ def run_dir(tmp_path_factory) -> Path:
     out = tmp / "run"
     res = dqct("+scenario=left", *SMOKE, f"hydra.run.dir={out}", cwd=tmp)
     assert res.returncode == 0, res.stderr[-3000:]
+    (tmp / "stdout.txt").write_text(res.stdout)
     return out
+
+
+def test_the_run_folder_is_said_first_and_dqct_log_holds_the_log(run_dir: Path):
+    stdout = (run_dir.parent / "stdout.txt").read_text().splitlines()
+    assert stdout[0] == f"run folder: {run_dir}", stdout[:3]  # before training starts
+    assert stdout[-1] == f"run folder: {run_dir}"
+    log = (run_dir / "dqct.log").read_text()
+    lines = log.splitlines()
+    assert lines[0].endswith(f"[INFO] - run folder: {run_dir}"), lines[:2]
+    assert "iteration 4, 1024 steps: training success" in log  # the last validation
+    assert '"success_rate":' in log  # the evaluation summary
+    for line in stdout:  # everything the console said is in the log
+        assert line in log, line
+
+
+def test_eval_json_names_the_world_and_split_of_every_block(run_dir: Path):
+    summary = json.loads((run_dir / "eval.json").read_text())
+    assert (summary["world"], summary["split"]) == ("go1", "standard")  # the training world
+    assert set(summary["robustness"]) == {"standard", "hard"}
+    for split, worlds in summary["robustness"].items():
+        assert set(worlds) == {"ideal", "go1"}
+        for world, report in worlds.items():
+            assert (report["world"], report["split"]) == (world, split)
+
+
+def test_world_of_names_the_preset_or_custom():
+    import dataclasses
+
+    from blct.config import SimParams
+    from blct.experiments.run_eval import world_of
+    from blct.model.locomotion import preset
+
+    assert world_of(SimParams()) == "ideal"
+    assert world_of(SimParams(locomotion=preset("go1_rough"))) == "go1_rough"
+    assert world_of(SimParams(tracking_tau=0.2)) == "custom"
+    custom = dataclasses.replace(preset("go1"), sway=0.3)
+    assert world_of(SimParams(locomotion=custom)) == "custom"
 
 
 def test_run_folder_is_complete(run_dir: Path):
@@ -65,6 +103,7 @@ def test_resume_continues_and_eval_mode(run_dir: Path, tmp_path: Path):
     rows = list(csv.DictReader((run_dir / "metrics.csv").open()))
     assert len(rows) > before
     assert float(rows[-1]["steps"]) >= 1536
+    assert "resuming from checkpoints/last.pt at step 1024" in (run_dir / "dqct.log").read_text()
     blob = torch.load(run_dir / "checkpoints" / "last.pt", weights_only=True)
     assert blob["ppo"]["global_step"] >= 1536
 

@@ -4,14 +4,19 @@ that is missing (in this process, through :func:`blct.experiments.job.run_job`).
 from __future__ import annotations
 
 import json
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 
 import torch
 
 from blct.experiments.paper import MODE_OF, TRAIN_OVERRIDES
 
-__all__ = ["train_overrides", "ensure_checkpoint", "parse_checkpoint_items"]
+__all__ = ["train_overrides", "ensure_checkpoint", "missing_checkpoints",
+           "parse_checkpoint_items"]
+
+#: Where :func:`ensure_checkpoint` trains a missing checkpoint, and for how long.
+RUN_ROOT = "runs/compare"
+TRAIN_STEPS = 200_000
 
 
 def _print(message: str) -> None:
@@ -26,9 +31,29 @@ def train_overrides(method: str, scenario: str, total_steps: int = 200_000) -> l
             f"train.total_steps={int(total_steps)}", "eval.gif=false", "threads=1"]
 
 
+def _existing(method: str, scenario: str, path: str | Path | None,
+              run_root: str | Path) -> Path | None:
+    """The checkpoint :func:`ensure_checkpoint` would use without training, if any."""
+    if path is not None and Path(path).is_file():
+        return Path(path)
+    best = Path(run_root) / f"{scenario}-{MODE_OF[method]}" / "checkpoints" / "best.pt"
+    return best if best.is_file() else None
+
+
+def missing_checkpoints(methods: Sequence[str], scenarios: Sequence[str],
+                        checkpoints: Mapping[str, Mapping[str, str | Path]],
+                        run_root: str | Path = RUN_ROOT) -> list[tuple[str, str, Path]]:
+    """``(method, scenario, run folder)`` of every learned checkpoint that
+    :func:`ensure_checkpoint` would train (``checkpoints[method][scenario]`` missing and
+    no earlier training in ``run_root``), in the order it would train them."""
+    return [(m, s, Path(run_root) / f"{s}-{MODE_OF[m]}") for s in scenarios for m in methods
+            if m in TRAIN_OVERRIDES
+            and _existing(m, s, checkpoints.get(m, {}).get(s), run_root) is None]
+
+
 def ensure_checkpoint(method: str, scenario: str, path: str | Path | None,
-                      train_missing: bool = True, run_root: str | Path = "runs/compare",
-                      total_steps: int = 200_000,
+                      train_missing: bool = True, run_root: str | Path = RUN_ROOT,
+                      total_steps: int = TRAIN_STEPS,
                       log: Callable[[str], None] | None = _print) -> Path:
     """``path`` if it exists; else train one (``<run_root>/<scenario>-<mode>``) and return
     its ``checkpoints/best.pt``. Relative paths are taken from the working directory (the
@@ -36,12 +61,11 @@ def ensure_checkpoint(method: str, scenario: str, path: str | Path | None,
     :func:`blct.experiments.job.run_job`, so an installed package needs no ``examples/`` folder."""
     from blct.experiments.job import compose, run_job
 
-    if path is not None and Path(path).is_file():
-        return Path(path)
+    found = _existing(method, scenario, path, run_root)
+    if found is not None:
+        return found
     run_dir = Path(run_root) / f"{scenario}-{MODE_OF[method]}"
     best = run_dir / "checkpoints" / "best.pt"
-    if best.is_file():
-        return best
     if not train_missing:
         raise FileNotFoundError(f"no {method} checkpoint for {scenario}: {path}")
     overrides = train_overrides(method, scenario, total_steps)

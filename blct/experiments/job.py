@@ -5,12 +5,20 @@ neither the library nor an installed copy ever needs the repository's ``examples
 The Hydra configuration is the package ``blct.conf``: the repository's ``configs/dqct``
 (``blct/conf`` links there; the wheel ships the files in ``blct/conf``). :func:`compose`
 builds one without a command line.
+
+The job logs through :mod:`logging` (the ``blct`` loggers): the run folder first, a line when
+the numba kernels compile (a first run), the training's progress at every validation, the
+evaluation summary. The lines go to the run folder's ``dqct.log`` (Hydra's log file for
+``examples/dqct.py``, or one this module opens, e.g. for a resumed run or an in-process
+caller) and, under Hydra, to the console.
 """
 
 from __future__ import annotations
 
 import json
-from collections.abc import Sequence
+import logging
+from collections.abc import Iterator, Sequence
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Any, cast
 
@@ -27,8 +35,13 @@ from blct.experiments.train import (
     sim_params,
     train,
 )
+from blct.model.kernel_cache import on_first_compile
 
 CONFIG_MODULE = "blct.conf"
+#: The job's log file in its run folder (Hydra names it after the script, examples/dqct.py).
+LOG_FILE = "dqct.log"
+COMPILING = "compiling the numba kernels (first run only, about a minute; cached afterwards)"
+log = logging.getLogger(__name__)
 
 
 def compose(overrides: Sequence[str] = ()) -> dict[str, Any]:
@@ -110,20 +123,59 @@ def run_job(cfg: dict[str, Any], run_dir: Path, overrides: Sequence[str] = ()) -
     """
     cfg, resumed_dir = prepare(cfg, overrides, run_dir)
     run_dir = resumed_dir or run_dir
-    if cfg.get("mode") == "eval":
-        ppo = evaluation_ppo(cfg, load_checkpoint(cfg["checkpoint"]))
-        write_config(run_dir, cfg)
-    else:
-        last = run_dir / "checkpoints" / "last.pt"
-        if cfg.get("resume") and last.is_file():
-            load_checkpoint(last)  # unreadable: fail before config.yaml is touched
-        write_config(run_dir, cfg)
-        ppo = train(cfg, run_dir)
-        best = run_dir / "checkpoints" / "best.pt"
-        if best.exists():
-            ppo = evaluation_ppo(cfg, load_checkpoint(best))
-    summary = run_evaluation(ppo, cfg, run_dir) if cfg["eval"].get("enabled", True) else None
+    blob = load_checkpoint(cfg["checkpoint"]) if cfg.get("mode") == "eval" else None
+    last = run_dir / "checkpoints" / "last.pt"
+    if blob is None and cfg.get("resume") and last.is_file():
+        load_checkpoint(last)  # unreadable: fail before config.yaml is touched
+    with run_log(run_dir), on_first_compile(lambda: log.info(COMPILING)):
+        log.info("run folder: %s", run_dir)
+        if blob is not None:
+            ppo = evaluation_ppo(cfg, blob)
+            write_config(run_dir, cfg)
+        else:
+            write_config(run_dir, cfg)
+            ppo = train(cfg, run_dir)
+            best = run_dir / "checkpoints" / "best.pt"
+            if best.exists():
+                ppo = evaluation_ppo(cfg, load_checkpoint(best))
+        summary = None
+        if cfg["eval"].get("enabled", True):
+            summary = run_evaluation(ppo, cfg, run_dir)
+            log.info("%s", format_summary(summary))
+        log.info("run folder: %s", run_dir)
     return {"run_dir": str(run_dir), "eval": summary}
+
+
+@contextmanager
+def run_log(run_dir: Path) -> Iterator[None]:
+    """Inside the block the ``blct`` loggers write INFO lines to ``<run_dir>/dqct.log``
+    (appended; opened on the first line), unless a handler already writes that file (Hydra's
+    for a fresh ``examples/dqct.py`` run), and console log lines are written above the
+    training's progress bar instead of through it."""
+    from tqdm.contrib.logging import logging_redirect_tqdm
+
+    path = (run_dir / LOG_FILE).resolve()
+    logger = logging.getLogger("blct")
+    handlers = [*logging.getLogger().handlers, *logger.handlers]
+    handler = None
+    if not any(isinstance(h, logging.FileHandler) and Path(h.baseFilename).resolve() == path
+               for h in handlers):
+        run_dir.mkdir(parents=True, exist_ok=True)
+        handler = logging.FileHandler(path, delay=True)
+        handler.setFormatter(logging.Formatter(
+            "[%(asctime)s][%(name)s][%(levelname)s] - %(message)s"))
+        logger.addHandler(handler)
+    level = logger.level
+    if logger.getEffectiveLevel() > logging.INFO:
+        logger.setLevel(logging.INFO)
+    try:
+        with logging_redirect_tqdm():
+            yield
+    finally:
+        logger.setLevel(level)
+        if handler is not None:
+            logger.removeHandler(handler)
+            handler.close()
 
 
 def format_summary(summary: dict[str, Any]) -> str:

@@ -147,7 +147,7 @@ def robustness_report(
     device: str = "cpu",
 ) -> dict[str, dict[str, Any]]:
     """``{split: {world: report}}`` over every split and world (first ``instances`` of
-    each split when given)."""
+    each split when given); every report names its ``world`` and ``split``."""
     out: dict[str, dict[str, Any]] = {}
     for split in splits:
         layouts = scenarios.test_set(scenario, split=split)
@@ -157,6 +157,7 @@ def robustness_report(
         for world in worlds:
             report, _ = evaluate_world(make_controller, scenario, params, world, seeds,
                                        layouts, context, device)
+            report["split"] = split
             out[split][world_name(world)] = report
     return out
 

@@ -12,6 +12,7 @@ import torch
 
 from bilevel.rl.ppo import PPO
 from blct import scenarios
+from blct.config import SimParams
 from blct.experiments.build import (
     build_policy,
     lower_context,
@@ -24,7 +25,7 @@ from blct.experiments.checkpoint_files import restore
 from blct.experiments.evaluate import EvalResult, evaluate, policy_controller
 
 __all__ = ["evaluation_ppo", "EVAL_TIMING_KEYS", "json_safe", "write_json", "run_evaluation",
-           "write_test_gif"]
+           "world_of", "write_test_gif"]
 
 
 def evaluation_ppo(cfg: dict[str, Any], blob: dict[str, Any]) -> PPO:
@@ -66,7 +67,8 @@ def run_evaluation(ppo: PPO, cfg: dict[str, Any], run_dir: Path) -> dict[str, An
     """Evaluate on the scenario's test set; write ``eval.json`` and ``timing.json``.
 
     The top-level figures are the run's own world (its ``sim`` config) on the standard
-    split; ``eval.json["robustness"][split][world]`` repeats the evaluation under every
+    split, named by its ``world`` and ``split`` keys (:func:`world_of`);
+    ``eval.json["robustness"][split][world]`` repeats the evaluation under every
     locomotion preset of ``eval.worlds`` on every split of ``eval.splits``, over
     ``eval.noise_seeds`` seeds (:func:`blct.experiments.robustness.robustness_report`). Returns the
     summary (outcomes and timing together, as printed by the command)."""
@@ -88,6 +90,7 @@ def run_evaluation(ppo: PPO, cfg: dict[str, Any], run_dir: Path) -> dict[str, An
     everything = result.summary()
     summary = {"scenario": cfg["scenario"]["name"], "lower": policy_mode(cfg["lower"]),
                "controller": "onboard" if onboard is not None else "policy",
+               "world": world_of(sim_params(cfg)), "split": "standard",
                **{k: v for k, v in everything.items() if k not in EVAL_TIMING_KEYS}}
     summary["per_instance"] = {
         "success": result.success.tolist(),
@@ -115,6 +118,19 @@ def run_evaluation(ppo: PPO, cfg: dict[str, Any], run_dir: Path) -> dict[str, An
         write_test_gif(ppo, cfg, run_dir / "episode.gif", context, onboard)
     torch.set_num_threads(int(cfg.get("threads", 1)))
     return {**summary, **{k: everything[k] for k in EVAL_TIMING_KEYS}}
+
+
+def world_of(params: SimParams) -> str:
+    """The name of the world ``params`` simulates: its locomotion preset
+    (:data:`blct.model.locomotion.PRESETS`), or ``custom`` when it is none of them or the
+    plain tracking model (``sim.tracking_*``) is on."""
+    from blct.model.locomotion import PRESETS
+
+    if not params.tracking:
+        for name, preset in PRESETS.items():
+            if params.locomotion == preset:
+                return name
+    return "custom"
 
 
 def write_test_gif(ppo: PPO, cfg: dict[str, Any], path: Path, context: str | None = None,

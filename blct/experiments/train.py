@@ -23,6 +23,7 @@ This module is the training loop and its record; a run's objects are built by
 from __future__ import annotations
 
 import csv
+import logging
 import math
 import time
 from pathlib import Path
@@ -75,6 +76,8 @@ __all__ = [
     "write_test_gif",
 ]
 
+log = logging.getLogger(__name__)
+
 #: Per-iteration statistics that measure the machine, not the learning: kept out of
 #: ``metrics.csv`` (so it is reproducible byte for byte) and written to ``timing.csv``.
 TIMING_KEYS = ("fps", "time/collect", "time/update", "wall_time_s")
@@ -100,6 +103,7 @@ def train(cfg: dict[str, Any], run_dir: Path) -> PPO:
         restore(ppo, blob, cfg)
         best = tuple(blob.get("best_key", best))
         wall_before = float(blob.get("wall_time_s", 0.0))
+        log.info("resuming from checkpoints/last.pt at step %d", ppo.global_step)
     total = int(cfg["train"]["total_steps"])
     ppo.total_steps = total
     validation = validation_set(cfg)
@@ -141,6 +145,10 @@ def train(cfg: dict[str, Any], run_dir: Path) -> PPO:
             if key > best:
                 best = key
                 checkpoint("best.pt")
+            log.info("iteration %d, %d steps: training success %s, validation %.2f "
+                     "(best %.2f), %.0f steps/s", ppo.iteration, ppo.global_step,
+                     "n/a" if math.isnan(smoothed) else f"{smoothed:.2f}",
+                     val["success_rate"], best[0], stats.get("fps", math.nan))
         row = {k: v for k, v in stats.items() if isinstance(v, int | float)}
         history.append({k: v for k, v in row.items() if k not in TIMING_KEYS})
         timing.append({"iteration": row["iteration"], "steps": row["steps"],

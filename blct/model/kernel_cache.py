@@ -4,13 +4,16 @@ constant) of another file goes stale when that file changes (numba's documented
 limitation). :func:`drop_stale_cache` deletes the module's cached code when any such file
 changed since the code was cached. The files are found, not listed
 (:func:`kernel_sources`): moving a kernel or a constant to another module keeps the cache
-correct."""
+correct. :func:`on_first_compile` tells a caller when a cached kernel is really compiled (a
+fresh checkout, or after an edit), so a command can say why its first step is slow."""
 
 from __future__ import annotations
 
 import ast
 import sys
 import types
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from functools import cache
 from pathlib import Path
 from typing import Any
@@ -169,3 +172,36 @@ def drop_stale_cache(file: str, namespace: dict[str, Any]) -> None:
         mark.write_text(stamp)
     except (OSError, SyntaxError):  # a read-only install: numba caches elsewhere, or not at all
         pass
+
+
+@contextmanager
+def on_first_compile(callback: Callable[[], None]) -> Iterator[None]:
+    """Call ``callback()`` once inside the block, when numba starts compiling a kernel that
+    keeps an on-disk cache (``cache=True``) and did not find its machine code there.
+
+    Loading a kernel from the cache, and compiling a kernel that has no cache (it compiles
+    in every process), call nothing: the callback means "this is the first run, it is
+    compiling", e.g. to print that the first training iteration will be slow. Without numba
+    the block runs as it is."""
+    try:
+        from numba.core import event
+        from numba.core.caching import NullCache
+    except ImportError:  # pragma: no cover - numba is a dependency
+        yield
+        return
+    fired = False
+
+    class _FirstCompile(event.Listener):
+        def on_start(self, ev: Any) -> None:
+            nonlocal fired
+            dispatcher = (ev.data or {}).get("dispatcher")
+            cached = not isinstance(getattr(dispatcher, "_cache", None), NullCache | None)
+            if not fired and cached:
+                fired = True
+                callback()
+
+        def on_end(self, ev: Any) -> None:
+            pass
+
+    with event.install_listener("numba:compile", _FirstCompile()):
+        yield

@@ -36,3 +36,10 @@ hydra:
     subdir: ${oc.select:scenario.name,none}-${lower.name}-${lower.gradient}-seed${seed}
   job:
     chdir: false
+  job_logging:  # the console shows the job's lines as they are; dqct.log adds time and source
+    formatters:
+      plain:
+        format: "%(message)s"
+    handlers:
+      console:
+        formatter: plain

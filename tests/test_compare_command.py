@@ -1,0 +1,78 @@
+"""``examples/compare.py`` says what it will train and evaluate before it starts, writes into
+a new folder by default, and writes into one that holds files (the committed
+``results/compare`` among them) only when told to. The comparison itself is replaced by a
+stand-in here: what is checked is the command's own behaviour."""
+
+from __future__ import annotations
+
+import importlib.util
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+@pytest.fixture
+def cli(monkeypatch, tmp_path):
+    """``examples/compare.py`` as a module, run from an empty working directory, with
+    :func:`blct.experiments.compare.run_comparison` recording its calls."""
+    spec = importlib.util.spec_from_file_location("compare_cli", ROOT / "examples/compare.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    calls: list[dict] = []
+
+    def run_comparison(scenario_names, methods, checkpoints, out, **kwargs):
+        calls.append({"scenarios": list(scenario_names), "methods": list(methods),
+                      "out": str(out), **kwargs})
+        Path(out).mkdir(parents=True, exist_ok=True)
+        (Path(out) / "table1.md").write_text("| table |\n")
+        return {"wall_time_s": 0.0}
+
+    monkeypatch.setattr(mod.compare, "run_comparison", run_comparison)
+    monkeypatch.chdir(tmp_path)
+    mod.calls = calls
+    return mod
+
+
+def test_the_plan_is_said_before_anything_runs(cli, capsys):
+    assert cli.main(["--no-gifs"]) == 0
+    out = capsys.readouterr().out
+    first = out.splitlines()[0]
+    # no checkpoint here: the six learned runs are trained first, and it says so
+    assert first.startswith("training 6 missing checkpoint(s) first") and "200,000 steps" in first
+    for m in ("rl", "blct"):
+        for s in ("left", "forward", "right"):
+            assert f"{m}/{s} into runs/compare/{s}-" in first
+    assert "evaluating astar, rrtstar, rl, blct on left, forward, right: 100 test" in out
+    assert out.index("evaluating") < out.index("| table |")  # said before the table
+
+
+def test_no_train_with_a_missing_checkpoint_is_refused_up_front(cli, capsys):
+    assert cli.main(["--methods", "blct", "--scenarios", "left", "--no-train"]) == 2
+    assert "no checkpoint for blct/left" in capsys.readouterr().err
+    assert cli.calls == [] and not Path("runs").exists()
+    ckpt = Path("mine.pt")
+    ckpt.write_bytes(b"x")
+    assert cli.main(["--methods", "blct", "--scenarios", "left", "--no-train",
+                     "--checkpoints", f"blct.left={ckpt}"]) == 0
+    assert "training" not in capsys.readouterr().out
+
+
+def test_default_output_is_a_new_folder_and_overwriting_needs_asking(cli, capsys):
+    args = ["--methods", "astar", "--scenarios", "left", "--instances", "1"]
+    assert cli.main(args) == 0
+    first = Path(cli.calls[-1]["out"])
+    assert first.parent == Path("runs/compare") and (first / "table1.md").is_file()
+    assert not Path("results").exists()  # nothing committed is touched by default
+    # a folder that holds files is refused, named, and left as it was
+    committed = Path("results/compare")
+    committed.mkdir(parents=True)
+    (committed / "table1.md").write_text("committed\n")
+    assert cli.main([*args, "--out", str(committed)]) == 2
+    assert "results/compare already holds files; pass --overwrite" in capsys.readouterr().err
+    assert (committed / "table1.md").read_text() == "committed\n"
+    # --overwrite writes into it, and is what makes results/compare the default
+    assert cli.main([*args, "--overwrite"]) == 0
+    assert cli.calls[-1]["out"] == "results/compare"
+    assert (committed / "table1.md").read_text() == "| table |\n"
