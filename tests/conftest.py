@@ -1,7 +1,8 @@
-"""Shared pytest configuration: hypothesis profiles for the property-based suites.
+"""Shared pytest configuration: the geodesic cache of the session, hypothesis profiles.
 
-``ci`` (the default) keeps the fuzz suites bounded so the whole test command stays well
-under its time budget; ``long`` is the on-demand profile for a deeper search:
+Hypothesis profiles of the property-based suites (``HYPOTHESIS_PROFILE``): ``dev`` (the
+default, what ``bash scripts/test.sh`` runs: a short search that keeps the test command in
+minutes), ``ci`` (``.ci/run``: the deeper search CI has time for), ``long`` (on demand):
 
     HYPOTHESIS_PROFILE=long .venv/bin/python -m pytest tests/test_qp_fuzz.py tests/test_sim_fuzz.py
 """
@@ -14,10 +15,12 @@ import shutil
 import tempfile
 
 # Geodesic fields are cached on disk (blct.scenarios.geodesic): the suite, its subprocesses
-# included, uses a cache of its own, never the user's ~/.cache/blct.
-_CACHE = tempfile.mkdtemp(prefix="blct-test-cache-")
-os.environ["BLCT_CACHE"] = _CACHE
-atexit.register(shutil.rmtree, _CACHE, ignore_errors=True)
+# and its xdist workers (started after this runs, they inherit the variable) share one cache
+# of their own, never the user's ~/.cache/blct. Its writes are atomic (a rename).
+if "BLCT_TEST_CACHE" not in os.environ:
+    os.environ["BLCT_TEST_CACHE"] = tempfile.mkdtemp(prefix="blct-test-cache-")
+    atexit.register(shutil.rmtree, os.environ["BLCT_TEST_CACHE"], ignore_errors=True)
+os.environ["BLCT_CACHE"] = os.environ["BLCT_TEST_CACHE"]
 
 try:
     from hypothesis import HealthCheck, settings
@@ -27,6 +30,7 @@ except ImportError:  # hypothesis is a dev extra; the fuzz suites skip without i
 if settings is not None:
     common = dict(deadline=None, suppress_health_check=[HealthCheck.too_slow],
                   derandomize=False, print_blob=True)
+    settings.register_profile("dev", max_examples=15, **common)
     settings.register_profile("ci", max_examples=60, **common)
     settings.register_profile("long", max_examples=2000, **common)
-    settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "ci"))
+    settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "dev"))

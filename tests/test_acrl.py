@@ -70,7 +70,8 @@ def test_monitor_counts_violations_of_what_is_sent():
     env.close()
 
 
-@pytest.mark.parametrize("mode", ["implicit_penalty", "none"])
+@pytest.mark.parametrize("mode", [
+    "implicit_penalty", pytest.param("none", marks=pytest.mark.slow)])  # a training each
 def test_examples_acrl_runs_end_to_end(tmp_path: Path, mode: str):
     pytest.importorskip("mujoco")
     run_dir = tmp_path / "run"

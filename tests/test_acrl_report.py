@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -26,14 +27,16 @@ def test_summarise_two_tiny_runs(tmp_path: Path):
     pytest.importorskip("mujoco")
     pytest.importorskip("rliable")
     runs = tmp_path / "runs"
-    for seed in (0, 1):
-        cmd = [sys.executable, str(ROOT / "examples" / "acrl.py"), "task=r_l2", "mode=detached",
-               f"seed={seed}", "total_steps=128", "num_envs=2", "train.num_steps=64",
-               "train.num_minibatches=2", "train.update_epochs=1", "eval.every=128",
-               "eval.episodes=1", "eval.bench_actions=10", "progress=false",
-               f"hydra.run.dir={runs / 'r_l2' / 'detached' / f'seed{seed}'}"]
-        done = subprocess.run(cmd, cwd=tmp_path, capture_output=True, text=True, timeout=300)
-        assert done.returncode == 0, done.stderr[-2000:]
+    seed0 = runs / "r_l2" / "detached" / "seed0"
+    cmd = [sys.executable, str(ROOT / "examples" / "acrl.py"), "task=r_l2", "mode=detached",
+           "seed=0", "total_steps=128", "num_envs=2", "train.num_steps=64",
+           "train.num_minibatches=2", "train.update_epochs=1", "eval.every=128",
+           "eval.episodes=1", "eval.bench_actions=10", "progress=false",
+           f"hydra.run.dir={seed0}"]
+    done = subprocess.run(cmd, cwd=tmp_path, capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr[-2000:]
+    # the second seed's folder: the same run again (summarise reads folders, not seeds)
+    shutil.copytree(seed0, seed0.parent / "seed1")
     out = tmp_path / "out"
     out.mkdir()
     summary = summarise(runs, out)

@@ -14,9 +14,9 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parent.parent
-# two jobs of one PPO iteration each, one validation map, no test-set evaluation
+# jobs of one PPO iteration each, one validation map, no test-set evaluation
 TINY = ["+scenario=left", "train=smoke", "train.total_steps=256", "train.val_instances=1",
-        "eval.enabled=false", "seed=0,1"]
+        "eval.enabled=false", "sim.time_limit=10"]
 
 
 def _installed(*modules: str) -> bool:
@@ -26,10 +26,10 @@ def _installed(*modules: str) -> bool:
         return False
 
 
-def _sweep(tmp_path: Path, *launcher: str) -> list[str]:
+def _sweep(tmp_path: Path, seeds: str, *launcher: str) -> list[str]:
     out = tmp_path / "multirun"
-    cmd = [sys.executable, str(ROOT / "examples" / "dqct.py"), "-m", *TINY, *launcher,
-           f"hydra.sweep.dir={out}"]
+    cmd = [sys.executable, str(ROOT / "examples" / "dqct.py"), "-m", *TINY, f"seed={seeds}",
+           *launcher, f"hydra.sweep.dir={out}"]
     res = subprocess.run(cmd, cwd=tmp_path, capture_output=True, text=True, timeout=900,
                          env={**os.environ, "OMP_NUM_THREADS": "1"})
     assert res.returncode == 0, (res.stdout[-3000:], res.stderr[-3000:])
@@ -41,8 +41,15 @@ RUNS = ["left-qp-detached-seed0", "left-qp-detached-seed1"]
 
 @pytest.mark.skipif(not _installed("hydra_plugins.hydra_submitit_launcher", "submitit"),
                     reason="the cluster extra (hydra-submitit-launcher) is not installed")
+def test_submitit_local_sweep_runs_its_job_in_a_run_folder(tmp_path: Path):
+    assert _sweep(tmp_path, "0", "hydra/launcher=submitit_local") == RUNS[:1]
+
+
+@pytest.mark.slow  # two jobs, one after the other
+@pytest.mark.skipif(not _installed("hydra_plugins.hydra_submitit_launcher", "submitit"),
+                    reason="the cluster extra (hydra-submitit-launcher) is not installed")
 def test_submitit_local_sweep_writes_one_run_folder_per_job(tmp_path: Path):
-    assert _sweep(tmp_path, "hydra/launcher=submitit_local") == RUNS
+    assert _sweep(tmp_path, "0,1", "hydra/launcher=submitit_local") == RUNS
 
 
 @pytest.mark.slow  # a Ray cluster starts first: 5.7 min here on a loaded machine (submitit: 3.6)
@@ -52,4 +59,4 @@ def test_ray_sweep_on_a_local_cluster_writes_one_run_folder_per_job(tmp_path: Pa
     launcher = ["hydra/launcher=ray", "+hydra.launcher.ray.init.num_cpus=2",
                 "+hydra.launcher.ray.init.include_dashboard=false",
                 "+hydra.launcher.ray.remote.num_cpus=1"]
-    assert _sweep(tmp_path, *launcher) == RUNS
+    assert _sweep(tmp_path, "0,1", *launcher) == RUNS

@@ -9,6 +9,8 @@ import re
 import subprocess
 from pathlib import Path
 
+import pytest
+
 ROOT = Path(__file__).resolve().parent.parent
 # modules that need an optional extra; everything else must import
 OPTIONAL = ("blct.physics", "blct.baselines.rrtstar", "blct.controller.onnx_export",
@@ -20,6 +22,8 @@ PAGES = ("index.html", "bilevel.html", "bilevel/qp.html", "bilevel/qp/layer.html
          "blct/controller/onboard.html", "blct/scenarios.html")
 
 
+@pytest.mark.slow  # pdoc imports and renders every module; the imports without the extras are
+# checked in the default tier by tests/test_theseus_optional.py and tests/test_packaging.py
 def test_api_reference_builds_without_the_optional_extras(tmp_path: Path):
     blocked = tmp_path / "blocked"  # each optional extra, as if not installed
     for name in ("mujoco", "theseus", "ompl", "onnx", "onnxruntime"):

@@ -56,7 +56,7 @@ def _random_qps(B: int, n: int = 5, m: int = 24, seed: int = 0) -> QP:
 
 
 def test_qp_solve_and_adjoint_identical_on_two_threads() -> None:
-    qp = _random_qps(1000)
+    qp = _random_qps(512)  # split over two threads (kernel_threads: n ≥ 2 · MIN_PER_THREAD)
     results = []
     for threads in (1, 2):
         with torch_threads(threads):
@@ -75,12 +75,12 @@ def test_sim_step_identical_on_two_threads() -> None:
     runs = []
     for threads in (1, 2):
         with torch_threads(threads):
-            sim = DQCTSim(pool, 512, SimParams(), seed=5)
+            sim = DQCTSim(pool, 256, SimParams(), seed=5)
             obs, ctx = sim.reset(seed=5)
             gen = torch.Generator().manual_seed(1)
             out = [obs, ctx["G"]]
             for _ in range(12):
-                a = torch.randn(512, 5, generator=gen) * 2 * sim.action_scale
+                a = torch.randn(256, 5, generator=gen) * 2 * sim.action_scale
                 obs, reward, term, trunc, ctx, _ = sim.step(a)
                 out += [obs, reward, term, ctx["G"], ctx["h"]]
             runs.append(out)

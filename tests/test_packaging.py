@@ -124,6 +124,7 @@ def test_installed_copy_trains_and_evaluates_a_composed_config(installed: Path, 
     assert json.loads(res.stdout.strip().splitlines()[-1]) == {"instances": 2, "run_dir": "run"}
     for name in ("config.yaml", "metrics.csv", "eval.json", "checkpoints/last.pt"):
         assert (tmp_path / "run" / name).is_file(), name
+    assert "run folder: run" in (tmp_path / "run" / "dqct.log").read_text()  # in-process too
 
 
 def test_packages_never_reach_for_the_repository():

@@ -1,7 +1,7 @@
 """End to end: examples/dqct.py trains, checkpoints, resumes, evaluates and renders.
 
-A smoke configuration (a few PPO iterations) — it checks the pipeline and its outputs,
-not a success threshold.
+A smoke configuration (a few PPO iterations, 10 s episodes, one noise seed) — it checks the
+pipeline and its outputs, not a success threshold.
 """
 
 from __future__ import annotations
@@ -16,7 +16,8 @@ import pytest
 import torch
 
 ROOT = Path(__file__).resolve().parent.parent
-SMOKE = ["train=smoke", "scenario.pool_size=4", "eval.instances=6", "threads=1"]
+SMOKE = ["train=smoke", "scenario.pool_size=4", "eval.instances=6", "threads=1",
+         "sim.time_limit=10", "eval.noise_seeds=1"]
 
 
 def dqct(*args: str, cwd: Path) -> subprocess.CompletedProcess:
@@ -133,11 +134,18 @@ def test_corrupt_checkpoint_is_a_clear_error(tmp_path: Path):
     assert "cannot read checkpoint" in res.stderr
 
 
-def test_bad_config_values_fail_clearly(tmp_path: Path):
+def test_a_bad_config_value_fails_clearly(tmp_path: Path):
+    """The command's side of validation (tests/test_run_config.py checks every value): exit
+    status 2, the key named, no traceback, nothing written."""
     res = dqct("+scenario=left", *SMOKE, "lower.gradient=sideways",
                f"hydra.run.dir={tmp_path / 'w'}", cwd=tmp_path)
-    assert res.returncode != 0
-    assert "lower.gradient" in res.stderr
+    assert res.returncode == 2, res.stderr[-2000:]
+    assert "lower.gradient" in res.stderr and "Traceback" not in res.stderr
+    assert not (tmp_path / "w").exists()
+
+
+@pytest.mark.slow  # one subprocess per value; the default tier checks one
+def test_bad_config_values_fail_clearly(tmp_path: Path):
     res = dqct("+scenario=left", *SMOKE, "sim.dt=-1", f"hydra.run.dir={tmp_path / 'v'}",
                cwd=tmp_path)
     assert res.returncode != 0

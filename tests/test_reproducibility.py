@@ -1,9 +1,10 @@
 """Same seed and thread count → the same record, byte for byte, whether or not the run was
 killed and resumed on the way.
 
-Three smoke runs of ``examples/dqct.py`` (a few PPO iterations): two uninterrupted, one
-SIGKILLed after its first checkpoints and resumed with nothing but ``resume=<folder>``.
-The on-demand version (``-m slow``) kills at random moments, 20 times.
+Smoke runs of ``examples/dqct.py`` (a few PPO iterations, 10 s episodes): a reference, one
+SIGKILLed after its first checkpoints and resumed with nothing but ``resume=<folder>`` (the
+same bytes as the reference), one of another seed (other bytes). The slow tier (``-m slow``)
+adds a second uninterrupted run and kills at random moments, 20 times.
 """
 
 from __future__ import annotations
@@ -20,7 +21,8 @@ import pytest
 
 ROOT = Path(__file__).resolve().parent.parent
 SMOKE = ["+scenario=left", "train=smoke", "scenario.pool_size=4", "eval.instances=6",
-         "threads=1", "eval.gif=false", "train.checkpoint_every=1"]
+         "threads=1", "eval.gif=false", "train.checkpoint_every=1", "sim.time_limit=10",
+         "eval.noise_seeds=1"]
 RECORD = ("metrics.csv", "eval.json")
 
 
@@ -74,16 +76,20 @@ def reference(tmp_path_factory) -> Path:
     return tmp / "run"
 
 
-def test_same_seed_same_bytes(reference: Path, tmp_path: Path):
-    res = run(*SMOKE, f"hydra.run.dir={tmp_path / 'run'}", cwd=tmp_path)
-    assert res.returncode == 0, res.stderr[-3000:]
-    for name in RECORD:
-        assert (reference / name).read_bytes() == (tmp_path / "run" / name).read_bytes(), name
+def test_the_record_holds_learning_and_outcomes_not_timing(reference: Path):
     assert len(rows(reference / "metrics.csv")) == 4  # 1024 steps / 256 per iteration
     # timing lives beside the record, not in it
     assert "fps" not in rows(reference / "metrics.csv")[0]
     assert "planning_time_per_decision_s" not in (reference / "eval.json").read_text()
     assert "planning_time_per_decision_s" in (reference / "timing.json").read_text()
+
+
+@pytest.mark.slow  # the killed-and-resumed run below checks the same bytes in the default tier
+def test_same_seed_same_bytes(reference: Path, tmp_path: Path):
+    res = run(*SMOKE, f"hydra.run.dir={tmp_path / 'run'}", cwd=tmp_path)
+    assert res.returncode == 0, res.stderr[-3000:]
+    for name in RECORD:
+        assert (reference / name).read_bytes() == (tmp_path / "run" / name).read_bytes(), name
 
 
 def test_other_seed_other_record(reference: Path, tmp_path: Path):
@@ -112,7 +118,7 @@ def test_killed_at_random_moments_twenty_times(reference: Path, tmp_path: Path):
     rng = random.Random(0)
     for trial in range(20):
         out = tmp_path / f"run{trial}"
-        delay = rng.uniform(0.0, 25.0)  # start-up, training, validation or evaluation
+        delay = rng.uniform(0.0, 15.0)  # start-up, training, validation or evaluation
         start = time.monotonic()
         kill_when(out, tmp_path, lambda s=start, d=delay: time.monotonic() - s > d)
         for _ in range(3):  # a resume may itself be killed; here it runs to the end

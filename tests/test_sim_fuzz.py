@@ -9,8 +9,8 @@ valid flags and a valid next state, or raises a clear error (ValueError / TypeEr
 naming what is wrong) and leaves the simulator unchanged; the compiled and the torch
 path agree wherever both run, float32 and float64.
 
-Profiles (tests/conftest.py): ``ci`` by default, ``HYPOTHESIS_PROFILE=long`` for a deep
-search. Simulators are built once per (num_envs, dtype, path) and reused.
+Profiles (tests/conftest.py): ``dev`` by default, ``ci`` in CI, ``HYPOTHESIS_PROFILE=long``
+for a deep search. Simulators are built once per (num_envs, dtype, path) and reused.
 """
 
 from __future__ import annotations

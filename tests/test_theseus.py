@@ -93,7 +93,8 @@ def test_gradients_equal_native_without_active_constraints(gradient):
 
 
 # ============================================================== (b) active constraints
-@pytest.mark.parametrize("gradient", ["implicit", "unrolled"])
+@pytest.mark.parametrize("gradient", [
+    "implicit", pytest.param("unrolled", marks=pytest.mark.slow)])  # a gradcheck each
 def test_penalised_gradients_match_finite_differences(gradient):
     """With binding rows the layer's map is that of the penalised problem (one stage, no
     multipliers), which is smooth while the set of active hinges does not change."""
@@ -315,7 +316,8 @@ def next_pose_state(sim: DQCTSim, z: torch.Tensor) -> torch.Tensor:
     return integrate(sim.state, z, sim.params.dt)
 
 
-@pytest.mark.parametrize("yaw_weight, tol_unrolled", [(0.05, 1e-3), (None, 3e-2)])
+@pytest.mark.parametrize("yaw_weight, tol_unrolled", [
+    (0.05, 1e-3), pytest.param(None, 3e-2, marks=pytest.mark.slow)])  # central differences
 def test_dqct_nls_gradients_match_finite_differences(yaw_weight, tol_unrolled):
     """Unrolled gradients of the DQCT NLS lower level (exact signed distances, active
     collision rows) against central differences; implicit ones are exact where only
@@ -349,6 +351,7 @@ def test_dqct_nls_gradients_match_finite_differences(yaw_weight, tol_unrolled):
             assert float(err[curved].max()) < tol_nonlinear, gradient
 
 
+@pytest.mark.slow  # the one-step safety near walls is test_dqct_nls_keeps_the_next_pose_clear
 def test_dqct_nls_rollout_is_collision_free():
     """N(0, 3·scale) commands for 10 steps: no collision, and ≤ 1 % of the solves not
     certified (Gauss–Newton stalls on curved active rows at a stiff ρ: it leaves the
