@@ -4,11 +4,14 @@
     python examples/dqct.py +scenario=left lower.gradient=implicit     # ablation
     python examples/dqct.py +scenario=left lower=none                  # plain RL
     python examples/dqct.py +scenario=left lower=nls                   # NLS lower level (theseus)
-    python examples/dqct.py +scenario=left sim.tracking_tau=0.2        # any SimParams field
+    python examples/dqct.py +scenario=left sim.reward.progress=5       # any SimParams field
+    python examples/dqct.py +scenario=left locomotion=ideal sim.tracking_tau=0.2  # plain lag
     python examples/dqct.py resume=runs/left/qp-detached/<time>        # the run's own config
     python examples/dqct.py +scenario=left mode=eval checkpoint=<run>/checkpoints/best.pt
 
-The configuration is the package's (``blct/conf``); the job is :func:`blct.experiments.job.run_job`.
+The configuration is ``configs/dqct`` (the package ``blct.conf``); the job is
+:func:`blct.experiments.job.run_job`, which logs (to the console and the run folder's
+``dqct.log``) the run folder first, then the progress and the evaluation summary.
 This script only wires Hydra's command line to it.
 """
 
@@ -29,12 +32,7 @@ from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig, OmegaConf
 
 from blct.checkpoint import CheckpointError
-from blct.experiments.job import (
-    format_summary,
-    legacy_overrides,
-    run_job,
-    unknown_command_line_keys,
-)
+from blct.experiments.job import run_job, unknown_command_line_keys
 from blct.experiments.run_config import ConfigError
 
 
@@ -44,7 +42,7 @@ def main(cfg: DictConfig) -> None:
     overrides = list(HydraConfig.get().overrides.task)
     plain = OmegaConf.to_container(cfg, resolve=True)
     try:
-        out = run_job(plain, hydra_dir, overrides)
+        run_job(plain, hydra_dir, overrides)
     except ConfigError as exc:
         print(f"error: {exc}", file=sys.stderr)
         sys.exit(2)
@@ -53,9 +51,6 @@ def main(cfg: DictConfig) -> None:
         sys.exit(1)
     finally:
         _drop_if_unused(hydra_dir, plain)
-    if out["eval"] is not None:
-        print(format_summary(out["eval"]))
-    print(f"run folder: {out['run_dir']}")
 
 
 def _drop_if_unused(hydra_dir: Path, cfg: dict) -> None:
@@ -68,7 +63,6 @@ def _drop_if_unused(hydra_dir: Path, cfg: dict) -> None:
 
 
 if __name__ == "__main__":
-    sys.argv[1:] = legacy_overrides(sys.argv[1:])
     if (unknown := unknown_command_line_keys(sys.argv[1:])) is not None:
         print(f"error: {unknown}", file=sys.stderr)
         sys.exit(2)

@@ -14,14 +14,14 @@ import torch
 
 from bilevel.rl.ppo import PPO
 from blct import scenarios
-from blct.config import sim_params
+from blct.config import SimParams, sim_params
 from blct.experiments.build import make_eval_sim
 from blct.experiments.evaluate import evaluate, policy_controller
 from blct.lower.modes import lower_context, policy_mode
 from blct.worlds import EvalResult
 
 __all__ = ["EVAL_TIMING_KEYS", "json_safe", "write_json", "run_evaluation",
-           "write_test_gif"]
+           "world_of", "write_test_gif"]
 
 
 #: Keys of :meth:`EvalResult.summary` that time the machine (``timing.json``, not
@@ -59,7 +59,8 @@ def run_evaluation(ppo: PPO, cfg: dict[str, Any], run_dir: Path) -> dict[str, An
     """Evaluate on the scenario's test set; write ``eval.json`` and ``timing.json``.
 
     The top-level figures are the run's own world (its ``sim`` config) on the standard
-    split; ``eval.json["robustness"][split][world]`` repeats the evaluation under every
+    split, named by its ``world`` and ``split`` keys (:func:`world_of`);
+    ``eval.json["robustness"][split][world]`` repeats the evaluation under every
     locomotion preset of ``eval.worlds`` on every split of ``eval.splits``, over
     ``eval.noise_seeds`` seeds (:func:`blct.experiments.robustness.robustness_report`). Returns the
     summary (outcomes and timing together, as printed by the command)."""
@@ -81,6 +82,7 @@ def run_evaluation(ppo: PPO, cfg: dict[str, Any], run_dir: Path) -> dict[str, An
     everything = result.summary()
     summary = {"scenario": cfg["scenario"]["name"], "lower": policy_mode(cfg["lower"]),
                "controller": "onboard" if onboard is not None else "policy",
+               "world": world_of(sim_params(cfg)), "split": "standard",
                **{k: v for k, v in everything.items() if k not in EVAL_TIMING_KEYS}}
     summary["per_instance"] = {
         "success": result.success.tolist(),
@@ -108,6 +110,19 @@ def run_evaluation(ppo: PPO, cfg: dict[str, Any], run_dir: Path) -> dict[str, An
         write_test_gif(ppo, cfg, run_dir / "episode.gif", context, onboard)
     torch.set_num_threads(int(cfg.get("threads", 1)))
     return {**summary, **{k: everything[k] for k in EVAL_TIMING_KEYS}}
+
+
+def world_of(params: SimParams) -> str:
+    """The name of the world ``params`` simulates: its locomotion preset
+    (:data:`blct.model.locomotion.PRESETS`), or ``custom`` when it is none of them or the
+    plain tracking model (``sim.tracking_*``) is on."""
+    from blct.model.locomotion import PRESETS
+
+    if not params.tracking:
+        for name, preset in PRESETS.items():
+            if params.locomotion == preset:
+                return name
+    return "custom"
 
 
 def write_test_gif(ppo: PPO, cfg: dict[str, Any], path: Path, context: str | None = None,
