@@ -6,6 +6,14 @@ puts the diagonal pairs (FL+RR, FR+RL) half a cycle apart. A swing foot travels 
 lift-off point to its touchdown target along a degree-5 Bézier curve whose repeated end
 control points give zero velocity and acceleration at both ends (no scuffing at lift-off,
 no stamping at touchdown), and rises along a second Bézier curve to ``swing_height``.
+
+Ground-speed matching (this project's addition): in the trunk frame a stance foot moves at
+``−v`` (the sweep) while the trunk walks at ``v``; a swing curve that starts and ends at
+rest *in the trunk frame* therefore lifts off and lands moving at ``v`` over the ground,
+and the landing foot brakes the robot through friction at every touchdown. Given the
+stance feet's displacement over one swing (``drift = −v·T_sw``), :func:`swing_point`
+adds ``drift·s`` to the curve and takes it off the Bézier's span, so the foot leaves and
+lands at the stance feet's trunk-frame velocity, i.e. at rest on the ground.
 """
 
 from __future__ import annotations
@@ -88,11 +96,21 @@ class PhaseGenerator:
 
 
 def swing_point(start: np.ndarray, end: np.ndarray, ground: np.ndarray, height: float,
-                s: np.ndarray) -> np.ndarray:
+                s: np.ndarray, drift: np.ndarray | None = None) -> np.ndarray:
     """Swing-foot positions ``(4, 3)``: horizontally from ``start`` to ``end`` (``(4, 3)``,
     only x, y read), vertically ``ground (4,)`` plus the lift profile times ``height``,
-    at progress ``s (4,)``."""
+    at progress ``s (4,)``.
+
+    ``drift (4, 2)``: the horizontal displacement of a stance foot over one swing (trunk
+    frame); the curve ``start + drift·s + B(s)·(end − start − drift)`` then leaves
+    ``start`` and reaches ``end`` with velocity ``drift`` per unit of ``s`` (ground-speed
+    matching, module doc). ``None``: at rest at both ends (``B`` alone).
+    """
     b = bezier5(PROGRESS, s)[:, None]
-    xy = start[:, :2] + b * (end[:, :2] - start[:, :2])
+    if drift is None:
+        xy = start[:, :2] + b * (end[:, :2] - start[:, :2])
+    else:
+        lin = np.clip(np.asarray(s, dtype=float), 0.0, 1.0)[:, None]
+        xy = start[:, :2] + lin * drift + b * (end[:, :2] - start[:, :2] - drift)
     z = ground + height * bezier5(LIFT, s)
     return np.concatenate([xy, z[:, None]], -1)

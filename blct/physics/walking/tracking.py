@@ -8,7 +8,9 @@ from it: :func:`record` runs a command sequence and takes, per 0.1 s step, the v
 robot executed (its displacement over the step in its own frame at the step's start, as
 the kinematic simulator integrates it); :func:`fit_lag` fits the model's exact discrete
 lag law to it; :func:`decompose` splits what the lag does not explain into bias, drift,
-sway and noise.
+sway and noise. :func:`square_wave` and :func:`rate_limited` are the trot's stress test:
+command reversals faster than its rate limit, and what that limit makes of them (the
+reference its tracking error is measured against).
 """
 
 from __future__ import annotations
@@ -19,6 +21,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from blct.physics import require_mujoco
+from blct.physics.walking.trot import limit_rate
 from blct.physics.walking.world import WalkingWorld
 
 
@@ -177,3 +180,35 @@ def dominant_frequency(signal: np.ndarray, dt: float) -> tuple[float, float]:
     i = 1 + int(np.argmax(spec[1:]))
     amp = 2.0 * spec[i] / np.hanning(len(x)).sum()
     return float(freqs[i]), float(amp)
+
+
+def square_wave(axis: int, amplitude: float, half_period: float, duration: float,
+                forward: float = 0.0, dt: float = 0.1) -> np.ndarray:
+    """Commands ``(N, 3)`` at ``dt``: ``forward`` on v_x, and on ``axis`` ``+amplitude``
+    and ``−amplitude`` in turn, each held ``half_period`` seconds (``axis`` 0 replaces
+    ``forward``)."""
+    n = round(duration / dt)
+    c = np.zeros((n, 3))
+    c[:, 0] = forward
+    flips = np.arange(n) // max(1, round(half_period / dt))
+    c[:, axis] = amplitude * np.where(flips % 2 == 0, 1.0, -1.0)
+    return c
+
+
+def rate_limited(commands: np.ndarray, accel_limit: tuple[float, float],
+                 vel_limits: tuple[float, float, float], control_dt: float,
+                 dt: float = 0.1) -> np.ndarray:
+    """What the trot's saturation and rate limit (:func:`~.trot.limit_rate`, from rest)
+    make of ``commands (N, 3)`` held ``dt`` each: the mean over each step of the command
+    it follows, ``(N, 3)``, comparable with :attr:`Recording.executed`."""
+    ticks = max(1, round(dt / control_dt))
+    box = np.asarray(vel_limits, dtype=float)
+    c = np.zeros(3)
+    out = np.empty((len(commands), 3))
+    for i, goal in enumerate(np.clip(np.asarray(commands, dtype=float), -box, box)):
+        acc = np.zeros(3)
+        for _ in range(ticks):
+            c = limit_rate(c, goal, accel_limit, control_dt)
+            acc += c
+        out[i] = acc / ticks
+    return out

@@ -11,11 +11,22 @@ further out and brakes); the feet go through the
 leg inverse kinematics (:mod:`.legs`) to joint targets that the joint-PD actuators
 (:class:`~.model.JointPD`) track.
 
+The body twist the feet are swept at is the command (saturated to ``vel_limits``, its
+rate limited to ``accel_limit``: :func:`limit_rate`) plus an integral loop on the
+velocity error that removes slip and sag; the *sum* is kept inside the velocity box
+(``vel_limits``), and the integral is clamped back to what the box leaves it
+(back-calculation anti-windup), so the feet are never swept faster than the robot's
+velocity limits and a saturated loop stores nothing that it would release later. A swing
+foot lifts off and lands at ground speed (:func:`~.gait.swing_point`'s ``drift``), so
+touchdown does not brake the robot.
+
 Targets are in the trunk frame, so the four stance feet define the trunk's attitude (the
-support keeps it parallel to the ground); ``level_gain`` adds a small attitude feedback
-(a stance foot's height is moved by the roll/pitch error times its lever arm). The
-measured velocity is the trunk's own, low-pass filtered over ``velocity_filter`` seconds:
-a state estimator's output on the real robot, the simulator's here.
+support keeps it parallel to the ground, as far as the stance legs' PD stiffness holds
+it); ``level_gain`` adds an attitude feedback: a stance foot's height is moved by the
+roll/pitch error times its lever arm (the leg on the high side shortened, on the low side
+lengthened). The measured velocity is the trunk's own, low-pass filtered over
+``velocity_filter`` seconds: a state estimator's output on the real robot, the
+simulator's here.
 """
 
 from __future__ import annotations
@@ -37,7 +48,9 @@ class TrotParams:
     height: float = 0.27  # nominal trunk height over the foot centres (m)
     stance_width: float = 0.0  # extra lateral offset of the feet beyond the hips (m)
     raibert_gain: float = 0.15  # k of Raibert's rule (s)
-    level_gain: float = 0.0  # attitude feedback (m of foot height per rad of tilt per m)
+    # attitude feedback (m of foot height per rad of tilt per m of lever arm), tuned on
+    # command reversals at full forward speed (docs/physics.md, the trot's stress waves)
+    level_gain: float = 0.5
     velocity_filter: float = 0.05  # time constant of the measured-velocity filter (s)
     press_rate: float = 0.5  # speed at which a landed foot is pressed to nominal (m/s)
     # the stance legs' share of the weight, as a feedforward in the PD targets
@@ -49,7 +62,8 @@ class TrotParams:
     max_step: float = 0.15  # limit on a touchdown point's distance from nominal (m)
     vel_limits: tuple[float, float, float] = (0.8, 0.4, 1.0)  # saturation of the command
     # integral velocity feedback (1/s) per axis: the sweep speed is the command plus
-    # k_i ∫(command − measured); removes the slow bias of slip and leg sag
+    # k_i ∫(command − measured), the sum kept inside vel_limits (module doc); removes the
+    # slow bias of slip and leg sag
     integral_gain: tuple[float, float, float] = (1.0, 1.0, 1.0)
     integral_limit: tuple[float, float, float] = (0.3, 0.2, 0.5)  # its clamp (m/s, rad/s)
     # the command is followed at most this fast (linear m/s² in norm, yaw rad/s²): a step
@@ -79,6 +93,7 @@ class TrotController:
         self.v_meas = np.zeros(3)
         self.integral = np.zeros(3)
         self.cmd = np.zeros(3)
+        self.twist = np.zeros(3)  # the body twist the stance feet were last swept at
 
     def stand_targets(self) -> np.ndarray:
         """Joint targets ``(12,)`` of the nominal standing posture."""
@@ -94,23 +109,20 @@ class TrotController:
         ground is, after the stance legs' sag under load) is the swing curves' base.
         """
         p = self.params
-        goal = np.clip(np.asarray(command, dtype=float), -np.array(p.vel_limits),
-                       np.array(p.vel_limits))
-        step = goal - self.cmd
-        lin = np.linalg.norm(step[:2])
-        if lin > p.accel_limit[0] * dt:
-            step[:2] *= p.accel_limit[0] * dt / lin
-        step[2] = np.clip(step[2], -p.accel_limit[1] * dt, p.accel_limit[1] * dt)
-        self.cmd = self.cmd + step
-        cmd = self.cmd
+        box = np.array(p.vel_limits)
+        goal = np.clip(np.asarray(command, dtype=float), -box, box)
+        self.cmd = cmd = limit_rate(self.cmd, goal, p.accel_limit, dt)
         a = dt / max(p.velocity_filter, dt)
         self.v_meas += a * (np.asarray(velocity, dtype=float) - self.v_meas)
         self.clock.advance(dt)
         stance, s = self.clock.phases()
         lim = np.array(p.integral_limit)
-        self.integral = np.clip(self.integral + np.array(p.integral_gain) * (cmd - self.v_meas)
-                                * dt, -lim, lim)
-        vx, vy, wz = cmd + self.integral
+        integral = np.clip(self.integral + np.array(p.integral_gain) * (cmd - self.v_meas)
+                           * dt, -lim, lim)
+        # command + correction inside the box; the integral keeps only what is applied
+        self.integral = np.clip(integral, -box - cmd, box - cmd)
+        self.twist = cmd + self.integral
+        vx, vy, wz = self.twist
         # stance sweep: ground-fixed feet move backwards in the trunk frame
         sweep = np.stack([vx - wz * self.feet[:, 1], vy + wz * self.feet[:, 0]], -1)
         # Raibert touchdown target
@@ -133,7 +145,9 @@ class TrotController:
         ground = -p.height
         if joints is not None and stance.any():
             ground = float(legs.forward(self.geom, joints)[stance, 2].mean())
-        fly = swing_point(self.liftoff, target, np.full(4, ground), p.gait.swing_height, s)
+        # a swing foot leaves and lands at the stance feet's trunk-frame velocity (−v_nom)
+        fly = swing_point(self.liftoff, target, np.full(4, ground), p.gait.swing_height, s,
+                          -v_nom * p.gait.swing_duration)
         feet[~stance] = fly[~stance]
         self.feet = feet
         self.was_stance = stance
@@ -148,6 +162,19 @@ class TrotController:
             jac = legs.jacobian(self.geom, q)
             q[stance] -= np.einsum("lij,i->lj", jac[stance], force) / p.kp
         return q.ravel()
+
+
+def limit_rate(previous: np.ndarray, goal: np.ndarray, accel_limit: tuple[float, float],
+               dt: float) -> np.ndarray:
+    """One control period of the command's rate limit: ``previous (3,)`` moved towards
+    ``goal (3,)`` by at most ``accel_limit[0]·dt`` in the norm of (v_x, v_y) and
+    ``accel_limit[1]·dt`` in ω."""
+    step = np.asarray(goal, dtype=float) - previous
+    lin = np.linalg.norm(step[:2])
+    if lin > accel_limit[0] * dt:
+        step[:2] *= accel_limit[0] * dt / lin
+    step[2] = np.clip(step[2], -accel_limit[1] * dt, accel_limit[1] * dt)
+    return previous + step
 
 
 def home_targets() -> np.ndarray:
