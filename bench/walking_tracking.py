@@ -4,19 +4,23 @@ Measures, at the team's 10 Hz, the quantities of the kinematic world's locomotio
 (:mod:`blct.model.locomotion`) so that its presets can be set from the walking level: per-axis
 first-order lag τ (with and without a fitted acceleration limit), the yaw-rate scale
 error, bias, drift, white noise, the gait's lateral sway (amplitude, frequency), foot slip,
-falls, and the throughput. Writes ``results/physics/walking_tracking.json`` and a plot
-``results/physics/walking_tracking.png``, and prints the comparison with the ``go1`` and
-``go1_rough`` presets.
+falls, the throughput, and the trot's stress waves (v_x 0.8 with a ±0.4 m/s lateral or a
+±1 rad/s yaw square wave flipping every 0.5 s, 60 s each: falls, tilt, the largest swept
+twist, the error against the rate-limited command). Writes
+``results/physics/walking_tracking.json`` and a plot ``results/physics/walking_tracking.png``,
+and prints the comparison with the ``go1`` and ``go1_rough`` presets.
 
-    nice .venv/bin/python bench/walking_tracking.py            # ≈ 1–2 min on a free core
+    nice .venv/bin/python bench/walking_tracking.py            # ≈ 2–3 min on a free core
     nice .venv/bin/python bench/walking_tracking.py --quick    # shorter runs, a smoke check
     nice .venv/bin/python bench/walking_tracking.py --team 20  # + the team with the payload
 
 ``--team N`` adds the same fits for the robots of the walking team (two Go1s, the payload
-on ball joints) on the first N instances of the left-turn test set under BLCT
-(``runs/readme/left-detached``): each robot's own-frame command against the velocity it
-executed, per decision step, pooled over robots and episodes (each episode's fit runs on
-its own sequence; the figures are means over episodes).
+on ball joints) on the first N instances of a test set (``--team-scenario``, left) under
+``--team-run``: a trained run folder (default BLCT's ``runs/readme/left-detached``, through
+the onboard controller) or ``astar`` / ``rrtstar`` (the planner and the shared tracker, as
+the walking Table I runs them; no checkpoint needed): each robot's own-frame command
+against the velocity it executed, per decision step, pooled over robots and episodes
+(each episode's fit runs on its own sequence; the figures are means over episodes).
 """
 
 from __future__ import annotations
@@ -91,7 +95,9 @@ def main() -> None:
     ap.add_argument("--seeds", type=int, default=3, help="random command sequences")
     ap.add_argument("--team", type=int, default=0,
                     help="also fit the team's robots on this many left-turn instances")
-    ap.add_argument("--team-run", default="runs/readme/left-detached")
+    ap.add_argument("--team-run", default="runs/readme/left-detached",
+                    help="a run folder, or astar / rrtstar (planner + shared tracker)")
+    ap.add_argument("--team-scenario", default="left")
     args = ap.parse_args()
     rand_len = 20.0 if args.quick else 60.0
     seeds = 1 if args.quick else args.seeds
@@ -159,20 +165,22 @@ def main() -> None:
                           "freq_10hz": fc, "amp_10hz": ampc,
                           "forward_mean": float(rec.executed[20:, 0].mean()),
                           "forward_std_10hz": float(rec.executed[20:, 0].std())}
+    out["stress"], stress_recs = stress_waves(world, 10.0 if args.quick else 60.0)
     out["throughput"] = {"sim_seconds_per_wall_second": sim / wall,
                          "control_steps_per_second_10hz": sim / wall / DT,
                          "note": "one robot, one process, shared 2-core CPU, tracking "
                                  "bookkeeping (contact scan) included"}
     if args.team:
-        out["team"] = team_tracking(args.team, args.team_run, gait_freq)
+        out["team"] = team_tracking(args.team, args.team_run, gait_freq, args.team_scenario)
     out["presets"] = {n: dataclasses.asdict(PRESETS[n]) for n in ("go1", "go1_rough")}
 
     path = Path(args.out)
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(json.dumps(out, indent=2, default=float) + "\n")
-    print(json.dumps({k: out[k] for k in ("steps", "random", "sway_at_0.5", "throughput",
-                                          "team") if k in out}, indent=1, default=float))
-    _plot(path.with_suffix(".png"), steps, fits, rand0)
+    print(json.dumps({k: out[k] for k in ("steps", "random", "sway_at_0.5", "stress",
+                                          "throughput", "team") if k in out},
+                     indent=1, default=float))
+    _plot(path.with_suffix(".png"), steps, fits, rand0, stress_recs)
     print("wrote", path)
 
 
@@ -190,22 +198,71 @@ def _append_fit(r: dict, command: np.ndarray, executed: np.ndarray, gait_freq: f
         r[key].append(getattr(res, key))
 
 
-def team_tracking(count: int, run: str, gait_freq: float) -> dict:
-    """Lag fits and residuals of the walking team's robots under a trained controller."""
-    from blct.controller import Controller
+STRESS = {"vy": (1, 0.4), "wz": (2, 1.0)}  # axis, amplitude of the square waves
+
+
+def stress_waves(world: WalkingWorld, duration: float) -> tuple[dict, dict]:
+    """The trot's stress test (as ``tests/test_walking_trot.py``): v_x 0.8 with a square
+    wave on v_y or ω flipping every 0.5 s, faster than the trot's rate limit lets it
+    follow. Per wave: whether it fell (and when), the trunk's range, the mean executed
+    v_x, the largest swept twist, and the mean |error| per axis against the command and
+    against what the trot's saturation and rate limit make of it (after the first
+    second). Returns the figures and the recordings (for the plot)."""
+    p = world.params
+    out, recs = {}, {}
+    for name, (axis, amp) in STRESS.items():
+        world.reset()
+        cmds = tracking.square_wave(axis, amp, 0.5, duration, forward=0.8, dt=DT)
+        rec = tracking.record(world, cmds, DT)
+        ref = tracking.rate_limited(cmds, p.accel_limit, p.vel_limits, world.control_dt, DT)
+        fell = np.nonzero((rec.height < 0.15) | (rec.tilt > 0.8))[0]
+        upto = int(fell[0]) if len(fell) else len(cmds)
+        settled = slice(round(1.0 / DT), upto)
+        out[name] = {"seconds": duration, "half_period_s": 0.5, "amplitude": amp,
+                     "forward": 0.8, **summarise(rec),
+                     "fell_at_s": float(fell[0] * DT) if len(fell) else None,
+                     "mean_vx": float(rec.executed[settled, 0].mean()),
+                     "max_swept": rec.swept[:upto].max(0).tolist(),
+                     "mean_abs_error_vs_command": np.abs(
+                         rec.executed - cmds)[settled].mean(0).tolist(),
+                     "mean_abs_error_vs_rate_limited": np.abs(
+                         rec.executed - ref)[settled].mean(0).tolist()}
+        recs[name] = (rec, ref)
+    return out, recs
+
+
+def team_tracking(count: int, run: str, gait_freq: float, scenario: str = "left") -> dict:
+    """Lag fits and residuals of the walking team's robots under a trained controller
+    (``run`` a run folder) or a planner and the shared tracker (``astar`` / ``rrtstar``)."""
     from blct.physics.walking.team import WalkingTeam, run_episode
     from blct.scenarios import test_set
 
-    ctrl = Controller.load(run, fallback="solver")
+    planner = run in ("astar", "rrtstar")
+    if planner:
+        import torch
+
+        from blct.physics.walking.table import planner_decide
+
+        torch.set_num_threads(1)
+    else:
+        from blct.controller import Controller
+
+        ctrl = Controller.load(run, fallback="solver")
     per: dict = {n: {"tau_s": [], "tau_with_accel_s": [], "accel_limit": [], "bias": [],
                      "drift": [], "sway": [], "noise": []} for n in AXES}
-    outcomes = []
-    for lay in test_set("left")[:count]:
-        ctrl.set_map(lay)
-        ctrl.reset()
+    outcomes, tilts = [], []
+    for lay in test_set(scenario)[:count]:
+        team = WalkingTeam(lay.walls, lay.start)
+        if planner:
+            decide = planner_decide(run, lay, team)[0]
+        else:
+            ctrl.set_map(lay)
+            ctrl.reset()
+            decide = ctrl
         trace: list[dict] = []
-        res = run_episode(WalkingTeam(lay.walls, lay.start), ctrl, lay.goal, trace=trace)
+        res = run_episode(team, decide, lay.goal, trace=trace)
         outcomes.append(res.outcome)
+        tilts.append(res.max_tilt)
         if len(trace) < 20:
             continue  # too short to fit
         cmd = np.array([s["command"] for s in trace])  # (T, 2, 3)
@@ -215,20 +272,23 @@ def team_tracking(count: int, run: str, gait_freq: float) -> dict:
                 _append_fit(per[name], cmd[:, k, axis], vel[:, k, axis], gait_freq)
     fitted = {n: {k: float(np.median(v)) if k == "accel_limit" else float(np.mean(v))
                   for k, v in r.items() if v} for n, r in per.items()}
-    return {"run": run, "instances": count, "outcomes": outcomes,
+    return {"run": run, "scenario": scenario, "instances": count, "outcomes": outcomes,
+            "max_tilt_rad": tilts,
             "robot_sequences_fitted": len(per["vx"]["tau_s"]), "fits": fitted,
             "note": "per robot and episode; accel_limit is the median, the rest means. "
                     "Episodes are 3-7 s, so drift (a 2 s window) is poorly resolved"}
 
 
-def _plot(path: Path, steps: dict, fits: dict, rand0: tracking.Recording) -> None:
-    """Step responses (measured, fitted lag) per axis and a slice of a random run."""
+def _plot(path: Path, steps: dict, fits: dict, rand0: tracking.Recording,
+          stress: dict) -> None:
+    """Step responses (measured, fitted lag) per axis, a slice of a random run, and the
+    first 10 s of the stress waves."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, axs = plt.subplots(2, 3, figsize=(13, 6))
+    fig, axs = plt.subplots(3, 3, figsize=(13, 9))
     for axis, name in enumerate(AXES):
         rec, fit = steps[name]["_rec"], fits[name]
         t = np.arange(len(rec.command)) * DT
@@ -247,6 +307,19 @@ def _plot(path: Path, steps: dict, fits: dict, rand0: tracking.Recording) -> Non
         ax.plot(t, rand0.executed[:n, axis], lw=1)
         ax.set_title(f"random commands {name} (seed 0)")
         ax.set_xlabel("s")
+    for col, (name, (axis, amp)) in enumerate(STRESS.items()):
+        rec, ref = stress[name]
+        n = min(len(rec.command), round(10 / DT))
+        t = np.arange(n) * DT
+        ax = axs[2, col]
+        ax.plot(t, rec.command[:n, axis], "k--", lw=1, label="command")
+        ax.plot(t, ref[:n, axis], "k:", lw=1, label="after the trot's rate limit")
+        ax.plot(t, rec.executed[:n, axis], lw=1, label=f"executed {name}")
+        ax.plot(t, rec.executed[:n, 0], lw=1, label="executed vx")
+        ax.set_title(f"stress: vx 0.8, {name} ±{amp:g} flipping every 0.5 s")
+        ax.set_xlabel("s")
+        ax.legend(fontsize=7)
+    axs[2, 2].axis("off")
     fig.tight_layout()
     fig.savefig(path, dpi=90)
 

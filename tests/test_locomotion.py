@@ -119,8 +119,9 @@ def test_go1_walking_is_the_walking_tracking_json():
         assert p.bias[k] == pytest.approx(abs(fits[a]["bias"]), abs=0.0006)
         folded = fits[a]["noise"] ** 2 + (0 if a == "vy" else (sinc * fits[a]["sway"]) ** 2 / 2)
         assert p.noise[k] == pytest.approx(math.sqrt(folded), abs=0.0005)
-    assert p.accel_max == (fits["vx"]["accel_limit"], fits["wz"]["accel_limit"])
-    assert fits["vy"]["accel_limit"] == fits["vx"]["accel_limit"]
+    # the model limits the norm of (v_x, v_y): the tighter of the two axes' fitted limits
+    lin = min(fits["vx"]["accel_limit"], fits["vy"]["accel_limit"])
+    assert p.accel_max == (lin, fits["wz"]["accel_limit"])
     assert p.sway == pytest.approx(fits["vy"]["sway"], abs=0.0005)
     assert p.sway_freq == data["sway_at_0.5"]["lateral_freq_hz"]
     gait = data["protocol"]["trot"]["gait"]

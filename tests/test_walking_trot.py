@@ -88,25 +88,17 @@ def test_attitude_feedback_shortens_the_high_side(geom):
 
 def _stress(axis: int, amplitude: float, duration: float):
     """One Go1 without payload at v_x 0.8 under a square wave of ``amplitude`` on
-    ``axis`` flipping every 0.5 s: the recording, the largest |swept twist| per axis, and
-    the mean |executed − rate-limited command| per axis after the first second."""
+    ``axis`` flipping every 0.5 s: the recording (its feet swept inside the box
+    throughout) and the mean |executed − rate-limited command| per axis after the first
+    second."""
     world = WalkingWorld(single_robot_spec().compile())
     world.reset()
-    trot, swept = world.trots[0], np.zeros(3)
-    update = trot.update
-
-    def watched(*args, **kw):
-        q = update(*args, **kw)
-        swept[:] = np.maximum(swept, np.abs(trot.twist))
-        return q
-
-    trot.update = watched  # type: ignore[method-assign]
     cmds = tracking.square_wave(axis, amplitude, 0.5, duration, forward=0.8)
     rec = tracking.record(world, cmds)
     p = world.params
     ref = tracking.rate_limited(cmds, p.accel_limit, p.vel_limits, world.control_dt)
     err = np.abs(rec.executed - ref)[10:].mean(0)
-    assert np.all(swept <= np.array(p.vel_limits) + 1e-12)
+    assert np.all(rec.swept <= np.array(p.vel_limits) + 1e-12)
     return rec, err
 
 

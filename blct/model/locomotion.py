@@ -65,36 +65,43 @@ Presets (:data:`PRESETS`, :func:`preset`). Where the values come from:
   velocity, a real Go1's odometry drifts); its acceleration limits (2, 4) are gentler
   than the walking robot's (1–1.5). The values were left as they are for now: changing
   them retrains every go1 result in docs/robustness.md.
-* ``go1_walking``: those measurements as a preset, the kinematic world calibrated against
-  the walking one (docs/physics.md, "The fast world calibrated against the walking one").
-  Every value from ``results/physics/walking_tracking.json``, ``team.fits`` (the team's
-  robots carrying the payload under BLCT, 36 robot-episodes on left; means, the
-  acceleration limits medians), per axis (v_x, v_y, ω):
+* ``go1_walking``: the walking robot's measurements as a preset, the kinematic world
+  calibrated against the walking one (docs/physics.md, "The fast world calibrated against
+  the walking one"). Every value from ``results/physics/walking_tracking.json``,
+  ``team.fits``, refitted for the trot of issue 26 (feet swept inside the velocity box,
+  ground-speed swing, attitude feedback: :mod:`blct.physics.walking.trot`) with
+  ``bench/walking_tracking.py --team 20 --team-run astar``: the team's robots carrying the
+  payload under A* and the shared tracker, 40 robot-episodes on left (the BLCT checkpoint
+  of the first fit, ``runs/readme/left-detached``, was not at hand; the planner needs
+  none); means, the acceleration limits medians; per axis (v_x, v_y, ω):
 
-  - ``tau`` = ``tau_with_accel_s`` 0.227 / 0.162 / 0.156 → 0.23 / 0.16 / 0.16 s, with
-    ``accel_max`` = ``accel_limit`` (1.0 [v_x and v_y alike: the model's limit on their
-    norm], 1.5): the lag fitted *together* with the limits, as the model applies them
-    (``tau_s`` 0.47 / 0.32 / 0.30 is the lag fitted without limits, not used);
-  - ``noise`` = ``noise`` 0.125 / 0.112 / 0.206 with the gait sway the model has no term
-    for folded into its variance: ``sway`` 0.028 m/s on v_x and 0.213 rad/s on ω at the
+  - ``tau`` = ``tau_with_accel_s`` 0.297 / 0.146 / 0.083 → 0.30 / 0.15 / 0.08 s, with
+    ``accel_max`` = (``accel_limit`` 0.75 [the tighter of v_x's 1.0 and v_y's 0.75: the
+    model limits the norm of the two], 2.0): the lag fitted *together* with the limits,
+    as the model applies them (``tau_s`` 0.41 / 0.24 / 0.14 is the lag fitted without
+    limits, not used);
+  - ``noise`` = ``noise`` 0.081 / 0.073 / 0.141 with the gait sway the model has no term
+    for folded into its variance: ``sway`` 0.021 m/s on v_x and 0.209 rad/s on ω at the
     gait frequency, each as the variance of its step mean, ``(A·sinc(fΔt))²/2``, so
-    σ = √(0.125² + (0.9·0.028)²/2) = 0.127 and √(0.206² + (0.9·0.213)²/2) = 0.247; v_y
-    keeps 0.112 (its sway is the ``sway`` term). The fold matches the variance of what a
+    σ = √(0.081² + (0.9·0.021)²/2) = 0.083 and √(0.141² + (0.9·0.209)²/2) = 0.194; v_y
+    keeps 0.073 (its sway is the ``sway`` term). The fold matches the variance of what a
     robot turns in one step, which is what one step of the lower level sees; it
     overstates the sway over many steps: a 2.5 Hz sway's heading excursion is bounded
-    (±A/(2πf) ≈ ±0.014 rad), white noise's random walk is not (the closed loop corrects
+    (±A/(2πf) ≈ ±0.013 rad), white noise's random walk is not (the closed loop corrects
     it at 10 Hz);
-  - ``drift`` = ``drift`` 0.021 / 0.018 / 0.033; ``drift_tau`` = 2 s is *not* fitted: it
+  - ``drift`` = ``drift`` 0.022 / 0.012 / 0.024; ``drift_tau`` = 2 s is *not* fitted: it
     is the window over which the json's decomposition smooths the residual
     (``blct.physics.walking.tracking.decompose``), and episodes are 3–7 s ("poorly
-    resolved", the json's note). The white noise alone leaves ≈ 0.125/√20 ≈ 0.028
+    resolved", the json's note). The white noise alone leaves ≈ 0.08/√20 ≈ 0.018
     through that window, so the figure bounds a real drift from above;
-  - ``bias`` = |``bias``| 0.0096 / 0.0098 / 0.0095 → 0.01: the mean over episodes of
-    each episode's mean residual, used as the std of the model's zero-mean per-episode
-    bias (the json keeps no per-episode spread);
-  - ``yaw_scale_error`` = 1 − ``random.wz.steady_ratio`` = 0.015 (one robot under random
-    commands; the team fit has no yaw-scale figure, the step responses 1.0002);
-  - ``sway`` = ``fits.vy.sway`` 0.058 m/s at ``sway_freq`` = ``sway_at_0.5.lateral_freq_hz``
+  - ``bias`` = |``bias``| 0.063 / 0.004 / 0.009: the mean over episodes of each
+    episode's mean residual, used as the std of the model's zero-mean per-episode bias
+    (the json keeps no per-episode spread). On v_x it is not zero-mean: the walker
+    executes 0.72 m/s under a 0.8 m/s command held (its feet are not swept beyond the
+    box, and slip takes the rest), which the fit sees as a negative bias;
+  - ``yaw_scale_error`` = 1 − ``random.wz.steady_ratio`` = 0.02 (one robot under random
+    commands; the team fit has no yaw-scale figure);
+  - ``sway`` = ``fits.vy.sway`` 0.052 m/s at ``sway_freq`` = ``sway_at_0.5.lateral_freq_hz``
     2.5 Hz (the trot's 0.2 + 0.2 s stride, ``protocol.trot.gait``);
   - ``randomize`` = 0: the walking world has no randomisation to reproduce (both robots
     are the same MuJoCo model on the same flat ground, every episode); the spread of the
@@ -103,11 +110,17 @@ Presets (:data:`PRESETS`, :func:`preset`). Where the values come from:
 
   Not modelled: foot slip (``stance_slip_mean_m_s``, it is inside the fitted figures),
   falls, the legs' reach beyond the 0.65 × 0.30 m robot box (the walking world's main
-  failure, docs/physics.md), the sway's harmonics and its locking to the trot clock.
-  Against ``go1``: go1 lags longer on v_y and ω (0.3 / 0.25 s against 0.16 s) but
-  accelerates twice as fast (2 m/s², 4 rad/s² against 1 / 1.5), has the same v_x noise,
-  half the ω noise (0.125 against 0.247), 2.5× the drift, 3× the bias, a 5 % yaw-scale
-  error, a 2 Hz (CHAMP's) rather than 2.5 Hz sway and ±20 % randomisation.
+  failure, docs/physics.md), the sway's harmonics and its locking to the trot clock, and
+  the executed velocity's shortfall at the box's faces (a scale error on v_x, v_y, ω:
+  0.72 / 0.38 / 0.87 of 0.8 / 0.4 / 1.0 held, −0.80 of −0.8; inside the box the integral loop
+  closes it). The first fit (the trot before issue 26, under BLCT, 36 robot-episodes:
+  lag 0.23 / 0.16 / 0.16 s with limits 1.0, 1.5; noise 0.127 / 0.112 / 0.247; drift
+  0.021 / 0.018 / 0.033; bias 0.01; yaw scale 1.5 %; sway 0.058 m/s) is in docs/physics.md.
+  Against ``go1``: go1 lags longer on v_y and ω (0.3 / 0.25 s against 0.15 / 0.08 s) and
+  shorter on v_x (0.25 against 0.30 s), accelerates faster (2 m/s², 4 rad/s² against
+  0.75 / 2), has more noise on v_x and v_y (0.125 against 0.083 / 0.073), less on ω
+  (0.125 against 0.194), 2–4× the drift, a 5 % yaw-scale error, a 2 Hz (CHAMP's) rather
+  than 2.5 Hz sway and ±20 % randomisation.
 
 ``go1`` keeps even its gentlest randomised draw at or above a 0.2 s lag and 0.1 m/s
 (rad/s) noise on every axis, with drift; ``go1_rough`` (rough ground, slip) at or above
@@ -249,9 +262,9 @@ PRESETS: dict[str, LocomotionParams] = {
     # The walking Go1 of blct/physics/walking (results/physics/walking_tracking.json,
     # team.fits; module docstring): the fast world calibrated against the walking one.
     "go1_walking": LocomotionParams(
-        tau=(0.23, 0.16, 0.16), accel_max=(1.0, 1.5), noise=(0.127, 0.112, 0.247),
-        drift=(0.021, 0.018, 0.033), drift_tau=2.0, bias=(0.01, 0.01, 0.01),
-        yaw_scale_error=0.015, sway=0.058, sway_freq=2.5, randomize=0.0),
+        tau=(0.30, 0.15, 0.08), accel_max=(0.75, 2.0), noise=(0.083, 0.073, 0.194),
+        drift=(0.022, 0.012, 0.024), drift_tau=2.0, bias=(0.063, 0.004, 0.009),
+        yaw_scale_error=0.02, sway=0.052, sway_freq=2.5, randomize=0.0),
 }
 
 

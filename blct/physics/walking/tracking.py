@@ -32,7 +32,9 @@ class Recording:
     ``command (N, 3)`` and ``executed (N, 3)`` are own-frame (v_x, v_y, ω); ``fine_lateral``
     is the lateral velocity at the control rate (``fine_dt``); ``height`` and ``tilt`` the
     trunk's lowest height and largest tilt over each step; ``slip`` the mean horizontal
-    speed of the feet in ground contact over each step (m/s).
+    speed of the feet in ground contact over each step (m/s); ``swept (N, 3)`` the largest
+    |body twist| the trot swept its stance feet at over each step, per axis
+    (:attr:`~.trot.TrotController.twist`: command and integral loop together).
     """
 
     dt: float
@@ -43,6 +45,7 @@ class Recording:
     height: np.ndarray
     tilt: np.ndarray
     slip: np.ndarray
+    swept: np.ndarray
 
 
 def record(world: WalkingWorld, commands: np.ndarray, dt: float = 0.1,
@@ -60,6 +63,8 @@ def record(world: WalkingWorld, commands: np.ndarray, dt: float = 0.1,
     height = np.zeros(n)
     tilt = np.zeros(n)
     slip = np.zeros(n)
+    swept = np.zeros((n, 3))
+    trot = world.trots[robot]
     fine = []
     cmds = np.zeros((len(world.handles), 3))
     vel6 = np.zeros(6)
@@ -69,6 +74,7 @@ def record(world: WalkingWorld, commands: np.ndarray, dt: float = 0.1,
         lo, hi, slips = math.inf, 0.0, []
         for _ in range(ticks):
             world.tick(cmds)
+            swept[i] = np.maximum(swept[i], np.abs(trot.twist))
             s = world.states()[robot]
             fine.append(s.velocity[1])
             lo, hi = min(lo, s.pos[2]), max(hi, s.tilt)
@@ -88,7 +94,7 @@ def record(world: WalkingWorld, commands: np.ndarray, dt: float = 0.1,
         slip[i] = float(np.mean(slips)) if slips else 0.0
     return Recording(dt=dt, command=np.asarray(commands, dtype=float), executed=executed,
                      fine_dt=world.control_dt, fine_lateral=np.array(fine), height=height,
-                     tilt=tilt, slip=slip)
+                     tilt=tilt, slip=slip, swept=swept)
 
 
 def _has_geom(model, name: str) -> bool:
