@@ -10,6 +10,7 @@ fresh checkout, or after an edit), so a command can say why its first step is sl
 from __future__ import annotations
 
 import ast
+import os
 import sys
 import types
 from collections.abc import Callable, Iterator
@@ -169,7 +170,10 @@ def drop_stale_cache(file: str, namespace: dict[str, Any]) -> None:
         for f in cache_dir.glob(f"{here.stem}.*.nb[ci]"):
             f.unlink(missing_ok=True)
         cache_dir.mkdir(exist_ok=True)
-        mark.write_text(stamp)
+        # atomically: processes importing at once (pytest-xdist workers) never read half
+        tmp = mark.with_name(f"{mark.name}.{os.getpid()}.tmp")
+        tmp.write_text(stamp)
+        tmp.replace(mark)
     except (OSError, SyntaxError):  # a read-only install: numba caches elsewhere, or not at all
         pass
 
