@@ -59,6 +59,7 @@ from blct.checkpoint import load_checkpoint  # noqa: E402
 from blct.config import sim_params  # noqa: E402
 from blct.controller import CERTIFIED, Controller  # noqa: E402
 from blct.experiments.build import evaluation_ppo  # noqa: E402
+from blct.experiments.run_config import RunConfig  # noqa: E402
 from blct.sim.simulator import DQCTSim  # noqa: E402
 from tests.controller_cases import GO1_ROBUST, IDEAL, make_checkpoint, training_path  # noqa: E402
 
@@ -101,8 +102,8 @@ def bench_checkpoint(ckpt: Path, instances: int, steps: int, repeats: int,
                      cold: bool = True, paced_hz: float = 10.0, paced_n: int = 100) -> dict:
     ckpt = ckpt if ckpt.suffix == ".pt" else _best(ckpt)
     blob = load_checkpoint(ckpt)
-    cfg = {**blob["config"], "device": "cpu"}
-    ppo, params = evaluation_ppo(cfg, blob), sim_params(cfg)
+    cfg = RunConfig.from_dict({**blob["config"], "device": "cpu"})
+    ppo, params = evaluation_ppo(cfg, blob), cfg.sim
     r = training_path(ckpt, num=instances, steps=steps, noise=0.3, seed=0)
     layouts = r["layouts"]
     by_map = [np.nonzero(r["index"] == k)[0] for k in range(len(layouts))]

@@ -25,6 +25,7 @@ class CheckpointError(RuntimeError):
 
 
 def save_checkpoint(path: Path, ppo: PPO, cfg: dict[str, Any], extra: dict[str, Any]) -> None:
+    """Write ``ppo``'s state with the run's plain config dict (``RunConfig.to_dict()``)."""
     path.parent.mkdir(parents=True, exist_ok=True)
     blob = {"version": CHECKPOINT_VERSION, "config": cfg, "ppo": ppo.state_dict(), **extra}
     tmp = path.with_suffix(".tmp")
@@ -68,19 +69,18 @@ def check_checkpoint(blob: dict[str, Any], path: str | Path = "checkpoint") -> N
                                       "(a diverged run?); use an earlier checkpoint")
 
 
-def restore(ppo: PPO, blob: dict[str, Any], cfg: dict[str, Any]) -> None:
-    """Load a checkpoint into ``ppo``; mismatched architecture gives a clear error."""
+def restore(ppo: PPO, blob: dict[str, Any], cfg: Any) -> None:
+    """Load a checkpoint into ``ppo`` built for run config ``cfg`` (a
+    ``blct.experiments.run_config.RunConfig``); mismatched architecture gives a clear
+    error."""
     saved = blob["config"]
-    for key in ("hidden",):
-        if list(saved["train"][key]) != list(cfg["train"][key]):
-            raise CheckpointError(
-                f"checkpoint has train.{key}={saved['train'][key]}, config asks for "
-                f"{cfg['train'][key]}"
-            )
-    if policy_mode(saved["lower"]) != policy_mode(cfg["lower"]):
+    if list(saved["train"]["hidden"]) != list(cfg.train.hidden):
+        raise CheckpointError(f"checkpoint has train.hidden={saved['train']['hidden']}, "
+                              f"config asks for {list(cfg.train.hidden)}")
+    if policy_mode(saved["lower"]) != policy_mode(cfg.lower):
         raise CheckpointError(
             f"checkpoint was trained with lower mode {policy_mode(saved['lower'])!r}, "
-            f"config asks for {policy_mode(cfg['lower'])!r}"
+            f"config asks for {policy_mode(cfg.lower)!r}"
         )
     try:
         ppo.load_state_dict(blob["ppo"])

@@ -14,9 +14,9 @@ import torch
 
 from blct import scenarios
 from blct.checkpoint import load_checkpoint, save_checkpoint
-from blct.config import sim_params
 from blct.experiments.build import build_policy, evaluation_ppo, make_eval_sim, ppo_config
 from blct.experiments.job import compose
+from blct.experiments.run_config import RunConfig
 from blct.sim.simulator import DQCTSim
 
 # Every world spelled out in full (the configuration's defaults may change)
@@ -30,8 +30,9 @@ def make_checkpoint(path: Path, overrides: list[str] = tuple(IDEAL), seed: int =
     """A checkpoint of an untrained policy (scaled output layer, random normaliser)."""
     from bilevel.rl.ppo import PPO
 
-    cfg = compose(["+scenario=left", "train=smoke",
-                   f"train.hidden=[{','.join(map(str, hidden))}]", *overrides])
+    cfg = RunConfig.from_dict(compose(["+scenario=left", "train=smoke",
+                                       f"train.hidden=[{','.join(map(str, hidden))}]",
+                                       *overrides]))
     torch.manual_seed(seed)
     sim = make_eval_sim(cfg, 4)
     ppo = PPO(build_policy(cfg, sim), sim, ppo_config(cfg))
@@ -46,7 +47,7 @@ def make_checkpoint(path: Path, overrides: list[str] = tuple(IDEAL), seed: int =
                                                                     dtype=torch.float64)
         ppo.obs_rms.var = obs.double().var(0) + 0.05 + 0.1 * torch.rand(
             sim.obs_dim, generator=g, dtype=torch.float64)
-    save_checkpoint(path, ppo, cfg, {})
+    save_checkpoint(path, ppo, cfg.to_dict(), {})
     return path
 
 
@@ -57,10 +58,10 @@ def training_path(path: Path, num: int = 8, steps: int = 40, seed: int = 0,
     return the visited states with the command the training-time path gives at each
     (``DQCTSim.observe_at`` + ``PPO.predict`` in one batch) and its QP status."""
     blob = load_checkpoint(path)
-    cfg = {**blob["config"], "device": "cpu"}
+    cfg = RunConfig.from_dict({**blob["config"], "device": "cpu"})
     ppo = evaluation_ppo(cfg, blob)
-    params = sim_params(cfg)
-    layouts = scenarios.test_set(cfg["scenario"]["name"])[:num]
+    params = cfg.sim
+    layouts = scenarios.test_set(cfg.scenario.name)[:num]
     sim = DQCTSim(scenarios.stack(layouts), num, params, seed=seed, fixed_assignment=True)
     sim.reset(seed=seed)
     g = torch.Generator().manual_seed(seed)

@@ -15,6 +15,7 @@ from blct import scenarios
 from blct.controller.controller import CERTIFIED, SOLVER, STOPPED, Controller
 from blct.controller.errors import ControllerError
 from blct.controller.maps import layout_from_walls
+from blct.experiments.run_config import RunConfig
 from tests.controller_cases import GO1_PLAIN, GO1_ROBUST, IDEAL, make_checkpoint, training_path
 
 TOL = 1e-6
@@ -117,13 +118,12 @@ def test_an_episode_through_the_controller_is_the_training_paths(ckpts, world, b
     takes the training-time path's commands step by step, and the last command it keeps is
     the simulator's (the executed one, saturated to the limits without a lower level)."""
     from blct.checkpoint import load_checkpoint
-    from blct.config import sim_params
     from blct.experiments.build import evaluation_ppo
     from tests.controller_cases import sim_at
 
     blob = load_checkpoint(ckpts[world])
-    cfg = {**blob["config"], "device": "cpu"}
-    ppo, params = evaluation_ppo(cfg, blob), sim_params(cfg)
+    cfg = RunConfig.from_dict({**blob["config"], "device": "cpu"})
+    ppo, params = evaluation_ppo(cfg, blob), cfg.sim
     lay = scenarios.test_set("left")[3]
     sim = sim_at(params, [lay])
     ctl = Controller.load(ckpts[world], backend=backend, map=lay)
@@ -151,20 +151,19 @@ def test_uncertified_solves_stop_or_take_the_training_solver(ckpts, rollouts):
     infeasible: the controller stops there (zeros), or with fallback="solver" returns the
     training-time solver's (relaxed) command, so it equals the training path everywhere."""
     from blct.checkpoint import load_checkpoint
-    from blct.config import sim_params
     from blct.experiments.build import evaluation_ppo
     from tests.controller_cases import sim_at
 
     r = rollouts["go1_robust"]
     blob = load_checkpoint(ckpts["go1_robust"])
-    cfg = {**blob["config"], "device": "cpu"}
+    cfg = RunConfig.from_dict({**blob["config"], "device": "cpu"})
     ppo = evaluation_ppo(cfg, blob)
 
     vel = r["velocity"].copy()
     g = np.random.default_rng(0)
     vel[..., :2] = g.choice([-1.5, 1.5], size=vel[..., :2].shape)
     state = torch.from_numpy(r["state"]).float()
-    sim = sim_at(sim_params(cfg), r["layouts"])
+    sim = sim_at(cfg.sim, r["layouts"])
     obs, ctx = sim.observe_at(state, torch.from_numpy(r["last_cmd"]).float(),
                               torch.from_numpy(r["index"]), torch.from_numpy(vel).float())
     step = ppo.policy.act(ppo.normalize_obs(obs), ctx, deterministic=True)
@@ -265,14 +264,13 @@ def test_a_lower_level_option_it_does_not_implement_is_refused(monkeypatch):
     import dataclasses
 
     from blct import config
-    from blct.config import sim_params
     from blct.controller.controller import _check_lower_supported
 
     @dataclasses.dataclass(frozen=True)
     class Lower(config.LowerParams):
         future_option: float = 0.0
 
-    params = sim_params({})
+    params = config.SimParams()
     monkeypatch.setattr(config, "LowerParams", Lower)
     _check_lower_supported(dataclasses.replace(params, lower=Lower()))  # default: fine
     with pytest.raises(ControllerError, match="sim.lower.future_option=1.5 is not implemented"):

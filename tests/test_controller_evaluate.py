@@ -11,12 +11,12 @@ import pytest
 
 from blct import scenarios
 from blct.checkpoint import load_checkpoint
-from blct.config import sim_params
 from blct.controller.controller import Controller
 from blct.controller.evaluation import EvaluateController, evaluate_controller
 from blct.experiments import compare
 from blct.experiments.build import evaluation_ppo
 from blct.experiments.evaluate import evaluate, policy_controller
+from blct.experiments.run_config import RunConfig
 from tests.controller_cases import GO1_ROBUST, make_checkpoint
 
 
@@ -31,8 +31,8 @@ def test_evaluate_drives_the_onboard_controller_with_measured_state(ckpt, monkey
     """evaluate() hands an onboard controller the measured state (start / measure /
     decide); its episodes are the training-time path's (same outcomes, same paths)."""
     blob = load_checkpoint(ckpt)
-    cfg = {**blob["config"], "device": "cpu"}
-    ppo, params = evaluation_ppo(cfg, blob), sim_params(cfg)
+    cfg = RunConfig.from_dict({**blob["config"], "device": "cpu"})
+    ppo, params = evaluation_ppo(cfg, blob), cfg.sim
     layouts = scenarios.test_set("left")[:4]
     seen = []
     real = Controller.batch
@@ -91,9 +91,9 @@ def test_run_evaluation_goes_through_the_onboard_controller(ckpt, tmp_path, monk
     from blct.experiments.run_eval import run_evaluation
 
     blob = load_checkpoint(ckpt)
-    cfg = {**blob["config"], "device": "cpu",
-           "eval": {"instances": 3, "gif": True, "worlds": ["ideal", "go1"],
-                    "splits": ["standard"], "noise_seeds": 1}}
+    cfg = RunConfig.from_dict({**blob["config"], "device": "cpu",
+                               "eval": {"instances": 3, "gif": True, "worlds": ["ideal", "go1"],
+                                        "splits": ["standard"], "noise_seeds": 1}})
     ppo = evaluation_ppo(cfg, blob)
     made = []
     real = OnboardEvaluation.__call__
@@ -111,9 +111,9 @@ def test_run_evaluation_goes_through_the_onboard_controller(ckpt, tmp_path, monk
             distinct.append(p)
     assert len(made) >= 4 and len(distinct) >= 2  # main, the two worlds, the GIF
     assert (tmp_path / "episode.gif").stat().st_size > 0
-    want = evaluate(policy_controller(ppo), "left", sim_params(cfg),
+    want = evaluate(policy_controller(ppo), "left", cfg.sim,
                     instances=scenarios.test_set("left")[:3])
     assert summary["per_instance"]["success"] == want.success.tolist()
     assert summary["per_instance"]["collision"] == want.collision.tolist()
-    nls = {**cfg, "lower": {**cfg["lower"], "name": "nls"}}
-    assert onboard_evaluation(ppo, nls) is None  # no compiled controller: the PPO policy
+    # no compiled controller for the NLS lower level: the PPO policy
+    assert onboard_evaluation(ppo, cfg.sim, {"name": "nls"}) is None

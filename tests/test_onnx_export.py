@@ -14,6 +14,7 @@ import torch
 from blct.controller.actor import read_checkpoint
 from blct.controller.controller import CERTIFIED, Controller
 from blct.controller.onnx_export import export_onnx, onnx_session
+from blct.experiments.run_config import RunConfig
 from tests.controller_cases import GO1_ROBUST, make_checkpoint, training_path
 
 
@@ -30,7 +31,7 @@ def test_onnx_actor_equals_torch(ckpt, tmp_path):
     from blct.experiments.build import evaluation_ppo
 
     blob = load_checkpoint(ckpt)
-    ppo = evaluation_ppo({**blob["config"], "device": "cpu"}, blob)
+    ppo = evaluation_ppo(RunConfig.from_dict({**blob["config"], "device": "cpu"}), blob)
     path = tmp_path / "actor.onnx"
     data = export_onnx(ckpt, path)
     assert path.read_bytes() == data

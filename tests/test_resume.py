@@ -13,7 +13,7 @@ import yaml
 
 from blct.checkpoint import CheckpointError
 from blct.experiments.job import compose, prepare, run_job, write_config
-from blct.experiments.run_config import ConfigError, overridden_keys, resume_config
+from blct.experiments.run_config import ConfigError, RunConfig, overridden_keys, resume_config
 
 LEFT = ["+scenario=left", "train=smoke", "scenario.pool_size=4"]
 
@@ -26,22 +26,22 @@ def run_folder(tmp_path: Path) -> Path:
     return folder
 
 
-def resumed(folder: Path, *overrides: str) -> dict:
+def resumed(folder: Path, *overrides: str) -> RunConfig:
     args = [f"resume={folder}", *overrides]
     return prepare(compose(args), args)[0]
 
 
 def test_nothing_needs_repeating(run_folder: Path):
     cfg = resumed(run_folder)
-    assert cfg["scenario"]["name"] == "left" and cfg["seed"] == 3
-    assert cfg["train"]["num_envs"] == 8  # train=smoke, not the default preset
-    assert cfg["resume"] == str(run_folder)
+    assert cfg.scenario.name == "left" and cfg.seed == 3
+    assert cfg.train.num_envs == 8  # train=smoke, not the default preset
+    assert cfg.resume == str(run_folder)
 
 
 def test_budget_threads_and_eval_may_change(run_folder: Path):
     cfg = resumed(run_folder, "train.total_steps=4096", "threads=2", "eval.instances=5")
-    assert cfg["train"]["total_steps"] == 4096
-    assert cfg["threads"] == 2 and cfg["eval"]["instances"] == 5
+    assert cfg.train.total_steps == 4096
+    assert cfg.threads == 2 and cfg.eval.instances == 5
 
 
 @pytest.mark.parametrize("override,key", [
@@ -62,12 +62,12 @@ def test_a_different_experiment_is_refused(run_folder: Path, override: str, key:
 
 def test_resume_force_takes_the_new_values(run_folder: Path):
     cfg = resumed(run_folder, "seed=4", "resume_force=true")
-    assert cfg["seed"] == 4
+    assert cfg.seed == 4
 
 
 def test_repeating_the_same_values_is_fine(run_folder: Path):
     cfg = resumed(run_folder, "+scenario=left", "train=smoke", "seed=3")
-    assert cfg["seed"] == 3
+    assert cfg.seed == 3
 
 
 def test_a_corrupt_checkpoint_fails_before_the_config_is_touched(run_folder: Path):
@@ -105,3 +105,16 @@ def test_resume_config_rules():
         resume_config(saved, asked, ["a"])
     assert resume_config(saved, asked, ["a"], force=True)["a"] == 2
     assert yaml.safe_load(yaml.safe_dump(out)) == out
+
+
+def test_a_budget_below_the_steps_done_is_refused_before_writing(tmp_path: Path):
+    """Issue 28, row 14: resuming with train.total_steps below the steps the run has done
+    would re-evaluate and rewrite config.yaml to the smaller budget; it is refused."""
+    args = [*LEFT, "train.total_steps=512", "eval.enabled=false"]
+    folder = tmp_path / "run"
+    run_job(compose(args), folder, args)
+    before = {p.name: p.read_bytes() for p in folder.iterdir() if p.is_file()}
+    again = [f"resume={folder}", "train.total_steps=256"]
+    with pytest.raises(ConfigError, match=r"train\.total_steps=256 is below the 512 steps"):
+        run_job(compose(again), tmp_path / "unused", again)
+    assert {p.name: p.read_bytes() for p in folder.iterdir() if p.is_file()} == before

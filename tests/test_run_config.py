@@ -14,12 +14,13 @@ import yaml
 
 from bilevel.rl.config import PPOConfig
 from blct.config import SimParams
-from blct.experiments.build import ppo_config
-from blct.experiments.job import compose, legacy_overrides
+from blct.experiments.job import compose, legacy_overrides, run_job
 from blct.experiments.run_config import (
     LOWER_CONFIGS,
     PPO_TRAIN_FIELDS,
     ConfigError,
+    QPLowerConfig,
+    RunConfig,
     lower_defaults,
     resolve_device,
     validate,
@@ -78,7 +79,7 @@ def test_every_ppo_field_is_in_the_train_configs(preset: str):
     train = yaml.safe_load((CONF / "train" / f"{preset}.yaml").read_text())
     assert set(PPO_TRAIN_FIELDS) <= set(train)
     cfg = compose(["+scenario=left", f"train={preset}"])
-    made = ppo_config(cfg)
+    made = RunConfig.from_dict(cfg).train.ppo
     for f in fields(PPOConfig):
         if f.name in train:
             assert getattr(made, f.name) == train[f.name], f.name
@@ -109,7 +110,7 @@ def test_plain_tracking_replaces_the_default_training_world():
 
 def test_train_fields_once_hidden_from_hydra_are_settable():
     cfg = compose([*BASE, "train.target_kl=0.02", "train.anneal_lr=false", "train.adam_eps=1e-6"])
-    made = ppo_config(cfg)
+    made = RunConfig.from_dict(cfg).train.ppo
     assert (made.target_kl, made.anneal_lr, made.adam_eps) == (0.02, False, 1e-6)
 
 
@@ -208,3 +209,32 @@ def test_the_command_refuses_an_unknown_key_before_hydra(tmp_path: Path):
     assert out.returncode == 2, out.stderr
     assert "valid: ['backend', 'gradient', 'name', 'projection_coef']" in out.stderr
     assert not (tmp_path / "runs").exists()
+
+
+@pytest.mark.parametrize("seed", [-1, 2**63])
+def test_a_seed_outside_the_generators_range_is_refused_before_writing(tmp_path: Path,
+                                                                        seed: int):
+    """Issue 28, row 3: the scenario registry draws training maps from non-negative seeds;
+    a seed outside the range is a ConfigError naming it, and no run folder content."""
+    args = ["+scenario=left", "train=smoke", f"seed={seed}"]
+    with pytest.raises(ConfigError, match=rf"seed must be in \[0, {2**63 - 1}\], got {seed}"):
+        run_job(compose(args), tmp_path / "run", args)
+    assert not (tmp_path / "run").exists()
+
+
+def test_the_typed_config_is_built_once_and_gives_back_its_dict():
+    """RunConfig.from_dict validates and types a resolved config; to_dict is the same
+    plain dict (config.yaml's bytes), and a saved config.yaml reads back the same."""
+    plain = compose([*BASE, "seed=5", "lower.projection_coef=0.25", "train.hidden=[16,8]"])
+    cfg = RunConfig.from_dict(plain)
+    assert isinstance(cfg.lower, QPLowerConfig) and cfg.lower.gradient == "detached"
+    assert cfg.train.hidden == (16, 8) and cfg.seed == 5
+    # the one PPOConfig of the run: train.* fields, the seed, lower.projection_coef
+    assert (cfg.train.ppo.seed, cfg.train.ppo.projection_coef) == (5, 0.25)
+    assert cfg.train.ppo.num_steps == plain["train"]["num_steps"]
+    assert cfg.sim == SimParams.from_dict(plain["sim"]) and cfg.scenario.name == "left"
+    assert cfg.to_dict() == plain and list(cfg.to_dict()) == list(plain)
+    text = yaml.safe_dump(cfg.to_dict(), sort_keys=False)
+    assert RunConfig.from_dict(yaml.safe_load(text)) == cfg
+    with pytest.raises(ConfigError, match=r"train\.hidden"):
+        RunConfig.from_dict({**plain, "train": {**plain["train"], "hidden": []}})

@@ -11,7 +11,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from blct.config import SimParams, sim_params
+from blct.config import SimParams
 from blct.controller.actor import Actor, actor_from_state
 from blct.controller.controller import Controller, _check_lower_supported
 from blct.controller.errors import ControllerError
@@ -76,15 +76,14 @@ class OnboardEvaluation:
         return made
 
 
-def onboard_evaluation(ppo: Any, cfg: dict[str, Any], fallback: str = "solver"
+def onboard_evaluation(ppo: Any, params: SimParams, lower: Any, fallback: str = "solver"
                        ) -> OnboardEvaluation | None:
-    """The :class:`OnboardEvaluation` of a trained :class:`bilevel.rl.ppo.PPO` under run
-    configuration ``cfg`` (its world and lower level), or ``None`` where this controller
-    does not implement the run's lower level (the NLS lower level, the braking cap): those
-    runs are evaluated through the PPO policy
+    """The :class:`OnboardEvaluation` of a trained :class:`bilevel.rl.ppo.PPO` in world
+    ``params`` with lower level ``lower`` (a run config's, typed or a dict), or ``None``
+    where this controller does not implement that lower level (the NLS lower level, the
+    braking cap): those runs are evaluated through the PPO policy
     (:func:`blct.experiments.evaluate.policy_controller`)."""
-    params = sim_params(cfg)
-    if lower_context(cfg["lower"]) != "qp":
+    if lower_context(lower) != "qp":
         return None
     try:
         _check_lower_supported(params)
@@ -92,7 +91,7 @@ def onboard_evaluation(ppo: Any, cfg: dict[str, Any], fallback: str = "solver"
         return None
     rms = ppo.obs_rms.state_dict() if ppo.obs_rms is not None else None
     actor = actor_from_state(ppo.policy.state_dict())
-    return OnboardEvaluation(actor, rms, float(ppo.config.clip_obs), policy_mode(cfg["lower"]),
+    return OnboardEvaluation(actor, rms, float(ppo.config.clip_obs), policy_mode(lower),
                              params, fallback)
 
 

@@ -5,6 +5,7 @@ checkpoint's policy for evaluation."""
 from __future__ import annotations
 
 import random
+from collections.abc import Mapping, Sequence
 from typing import Any, cast
 
 import numpy as np
@@ -17,15 +18,22 @@ from bilevel.rl.config import PPOConfig
 from bilevel.rl.ppo import PPO
 from blct import scenarios
 from blct.checkpoint import restore
-from blct.config import SimParams, sim_params
-from blct.experiments.run_config import PPO_TRAIN_FIELDS
+from blct.config import SimParams
+from blct.experiments.run_config import (
+    LOWER_CONFIGS,
+    ConfigError,
+    LowerConfig,
+    NLSLowerConfig,
+    RunConfig,
+    overridden_keys,
+)
 from blct.lower.modes import lower_context, policy_mode
 from blct.lower.qp import DQCTLowerLevel
 from blct.sim.simulator import DQCTSim
 
 __all__ = ["VALIDATION_SEED", "seed_everything", "build_lower", "build_policy", "ppo_config",
            "make_training_sim", "training_pool", "validation_set", "make_eval_sim",
-           "evaluation_ppo"]
+           "checkpoint_run_config", "evaluation_ppo"]
 
 VALIDATION_SEED = 1_000_003  # training-pool seeds are the run seeds (small integers)
 
@@ -38,7 +46,8 @@ def seed_everything(seed: int) -> None:
     torch.manual_seed(seed)
 
 
-def build_lower(lower: dict[str, Any], params: SimParams, device: Any = "cpu") -> tuple[Any, Any]:
+def build_lower(lower: LowerConfig | Mapping[str, Any], params: SimParams,
+                device: Any = "cpu") -> tuple[Any, Any]:
     """``(builder, layer)`` of the lower level a ``lower`` config asks for.
 
     ``lower=qp``: :class:`DQCTLowerLevel` + :class:`bilevel.QPLayer`; ``lower=nls``:
@@ -46,75 +55,108 @@ def build_lower(lower: dict[str, Any], params: SimParams, device: Any = "cpu") -
     an optional extra: a clear ImportError without it), its gradient ``lower.backward``
     in mode ``implicit``.
     """
+    if isinstance(lower, Mapping):  # a saved checkpoint's (or a bench's) plain dict
+        lower = cast(LowerConfig, LOWER_CONFIGS[lower["name"]](**lower))
     mode = policy_mode(lower)
-    if lower["name"] == "nls":
+    if isinstance(lower, NLSLowerConfig):
         from blct.lower.nls import DQCTNLSLowerLevel
 
         # a config string: NLSLayer validates it
-        backward = cast(NLSGradient, lower.get("backward", "implicit")
-                        if mode == "implicit" else "detached")
-        nls = NLSLayer(gradient=backward, **dict(lower.get("solver") or {}))
-        return DQCTNLSLowerLevel(params, alpha=float(lower.get("alpha", 1.0)),
-                                 device=device), nls
+        backward = cast(NLSGradient, lower.backward if mode == "implicit" else "detached")
+        nls = NLSLayer(gradient=backward, **dict(lower.solver))
+        return DQCTNLSLowerLevel(params, alpha=float(lower.alpha), device=device), nls
     gradient: QPGradient = "implicit" if mode == "implicit" else "detached"
-    layer = QPLayer(lower.get("backend", "native"), gradient)
+    layer = QPLayer(cast(Any, lower.backend), gradient)  # a validated backend name
     return (None if mode == "none" else DQCTLowerLevel(params, device=device)), layer
 
 
-def build_policy(cfg: dict[str, Any], sim: DQCTSim) -> BilevelPolicy:
-    lower, train = cfg["lower"], cfg["train"]
-    mode = policy_mode(lower)
-    builder, layer = build_lower(lower, sim.params, sim.device)
+def build_policy(cfg: RunConfig, sim: DQCTSim) -> BilevelPolicy:
+    mode = policy_mode(cfg.lower)
+    builder, layer = build_lower(cfg.lower, sim.params, sim.device)
     policy = BilevelPolicy(
         sim.obs_dim, sim.act_dim, builder, mode=mode,
         layer=layer,
-        hidden=tuple(train["hidden"]), init_log_std=train["init_log_std"],
+        hidden=cfg.train.hidden, init_log_std=cfg.train.init_log_std,
         action_scale=sim.action_scale.cpu(),
     )
-    return policy.to(cfg.get("device", "cpu"))
+    return policy.to(cfg.device)
 
 
-def ppo_config(cfg: dict[str, Any]) -> PPOConfig:
-    """Every :class:`PPOConfig` field ``train.*`` sets (the rest keep their defaults)."""
-    t = cfg["train"]
-    return PPOConfig(**{k: t[k] for k in PPO_TRAIN_FIELDS if k in t}, seed=int(cfg["seed"]),
-                     projection_coef=float(cfg["lower"].get("projection_coef", 0.0)))
+def ppo_config(cfg: RunConfig) -> PPOConfig:
+    """The run's :class:`PPOConfig` (built by :meth:`RunConfig.from_dict`)."""
+    return cfg.train.ppo
 
 
-def make_training_sim(cfg: dict[str, Any]) -> DQCTSim:
-    scen = cfg["scenario"]
-    pool = scenarios.stack(training_pool(cfg, int(scen["pool_size"]), int(cfg["seed"])))
-    return DQCTSim(pool, int(cfg["train"]["num_envs"]), sim_params(cfg), seed=int(cfg["seed"]),
-                   device=cfg.get("device", "cpu"), context=lower_context(cfg["lower"]))
+def make_training_sim(cfg: RunConfig) -> DQCTSim:
+    pool = scenarios.stack(training_pool(cfg, cfg.scenario.pool_size, cfg.seed))
+    return DQCTSim(pool, cfg.train.num_envs, cfg.sim, seed=cfg.seed, device=cfg.device,
+                   context=lower_context(cfg.lower))
 
 
-
-def training_pool(cfg: dict[str, Any], size: int, seed: int) -> list[scenarios.Layout]:
+def training_pool(cfg: RunConfig, size: int, seed: int) -> list[scenarios.Layout]:
     """``size`` maps of the run's scenario from training stream ``seed``, with the run's
     share of hard-regime instances (``scenario.hard_fraction``)."""
-    scen = cfg["scenario"]
-    return scenarios.training_pool(scen["name"], size, seed=seed,
-                                   hard_fraction=float(scen.get("hard_fraction", 0.0)))
+    return scenarios.training_pool(cfg.scenario.name, size, seed=seed,
+                                   hard_fraction=cfg.scenario.hard_fraction)
 
 
-def validation_set(cfg: dict[str, Any]) -> list[scenarios.Layout]:
+def validation_set(cfg: RunConfig) -> list[scenarios.Layout]:
     """Held-out maps for checkpoint selection: a training stream no pool ever uses, with
     the training pool's share of hard-regime instances."""
-    return training_pool(cfg, int(cfg["train"]["val_instances"]), VALIDATION_SEED)
+    return training_pool(cfg, cfg.train.val_instances, VALIDATION_SEED)
 
 
-
-def make_eval_sim(cfg: dict[str, Any], n: int, context: str | None = None) -> DQCTSim:
-    layouts = scenarios.test_set(cfg["scenario"]["name"])[:n]
-    return DQCTSim(scenarios.stack(layouts), n, sim_params(cfg), fixed_assignment=True,
-                   device=cfg.get("device", "cpu"),
-                   context=context or lower_context(cfg["lower"]))
+def make_eval_sim(cfg: RunConfig, n: int, context: str | None = None) -> DQCTSim:
+    layouts = scenarios.test_set(cfg.scenario.name)[:n]
+    return DQCTSim(scenarios.stack(layouts), n, cfg.sim, fixed_assignment=True,
+                   device=cfg.device, context=context or lower_context(cfg.lower))
 
 
-def evaluation_ppo(cfg: dict[str, Any], blob: dict[str, Any]) -> PPO:
-    """A PPO shell holding a checkpoint's policy and normaliser, for evaluation."""
-    saved = blob["config"]
-    cfg = {**cfg, "lower": saved["lower"], "train": saved["train"]}
+#: what evaluating a checkpoint compares between the command line and the checkpoint:
+#: ``(config key, what it is read from)``; a key is compared only where the user typed it
+#: (or the group holding it, ``lower=none``), so a plain ``mode=eval checkpoint=...``
+#: evaluates the checkpoint as it was trained
+EVAL_MATCH_KEYS = ("lower.name", "lower.gradient", "train.hidden")
+
+
+def _match_value(cfg: RunConfig, key: str) -> Any:
+    if key == "lower.name":
+        return cfg.lower.name
+    if key == "lower.gradient":
+        return policy_mode(cfg.lower)
+    return list(cfg.train.hidden)
+
+
+def checkpoint_run_config(cfg: RunConfig, saved: dict[str, Any],
+                          overrides: Sequence[str] = ()) -> RunConfig:
+    """The configuration ``mode=eval`` evaluates a checkpoint under: the request ``cfg``
+    with the checkpoint's ``lower`` and ``train`` (its policy needs them).
+
+    Raises :class:`ConfigError` naming both values where the command line (``overrides``)
+    asked for another lower level, gradient mode or network than the checkpoint was
+    trained with, unless ``eval_use_checkpoint_config=true``.
+    """
+    typed = overridden_keys(overrides)
+    ckpt = RunConfig.from_dict({**cfg.to_dict(), "lower": saved["lower"],
+                                "train": saved["train"]})
+    if not cfg.eval_use_checkpoint_config:
+        clashes = [f"{key}: checkpoint has {_match_value(ckpt, key)!r}, command line asks "
+                   f"for {_match_value(cfg, key)!r}"
+                   for key in EVAL_MATCH_KEYS
+                   if any(key == k or key.startswith(k + ".") for k in typed)
+                   and _match_value(ckpt, key) != _match_value(cfg, key)]
+        if clashes:
+            raise ConfigError(
+                f"checkpoint={cfg.checkpoint} was trained otherwise than asked:\n  "
+                + "\n  ".join(clashes)
+                + "\ndrop those overrides (the checkpoint's are used) or add "
+                "eval_use_checkpoint_config=true to evaluate it as it was trained")
+    return ckpt
+
+
+def evaluation_ppo(cfg: RunConfig, blob: dict[str, Any]) -> PPO:
+    """A PPO shell holding a checkpoint's policy and normaliser, for evaluation (``cfg``
+    has the checkpoint's lower level and network: :func:`checkpoint_run_config`)."""
     sim = make_eval_sim(cfg, 1)
     ppo = PPO(build_policy(cfg, sim), sim, ppo_config(cfg))
     # the training simulator's state (its num_envs) has no meaning for evaluation

@@ -17,9 +17,13 @@ from typing import Any, cast
 import yaml
 
 from blct.checkpoint import CheckpointError, load_checkpoint
-from blct.config import sim_params
-from blct.experiments.build import build_lower, evaluation_ppo
-from blct.experiments.run_config import ConfigError, overridden_keys, resume_config, validate
+from blct.experiments.build import build_lower, checkpoint_run_config, evaluation_ppo
+from blct.experiments.run_config import (
+    ConfigError,
+    RunConfig,
+    overridden_keys,
+    resume_config,
+)
 from blct.experiments.run_eval import json_safe, run_evaluation
 from blct.experiments.train import train
 
@@ -118,12 +122,13 @@ def stored_config(folder: Path) -> dict[str, Any]:
     return load_checkpoint(folder / "checkpoints" / "last.pt")["config"]
 
 
-def prepare(cfg: dict[str, Any], overrides: Sequence[str] = (),
-            run_dir: Path | None = None) -> tuple[dict[str, Any], Path | None]:
-    """The validated configuration and run folder of a job (nothing written yet).
+def prepare(cfg: Mapping[str, Any], overrides: Sequence[str] = (),
+            run_dir: Path | None = None) -> tuple[RunConfig, Path | None]:
+    """The validated, typed configuration and run folder of a job (nothing written yet).
 
     With ``resume`` the run folder is the resumed one and the configuration its stored one,
-    changed only as :func:`blct.experiments.run_config.resume_config` allows.
+    changed only as :func:`blct.experiments.run_config.resume_config` allows (resume
+    merges plain dicts; the typed config is built from the result).
     """
     if cfg.get("resume"):
         run_dir = resume_folder(cfg["resume"])
@@ -132,24 +137,42 @@ def prepare(cfg: dict[str, Any], overrides: Sequence[str] = (),
         if cfg.get("mode", "train") != "train":
             raise ConfigError("resume= continues training; use mode=eval checkpoint=... "
                               "to evaluate a run")
-    validate(cfg)
+    typed = RunConfig.from_dict(cfg)
     try:
-        build_lower(cfg["lower"], sim_params(cfg))  # lower=nls without theseus: ImportError
+        build_lower(typed.lower, typed.sim)  # lower=nls without theseus: ImportError
     except ImportError as exc:
         raise ConfigError(str(exc)) from exc
-    if cfg.get("mode") == "eval" and not cfg.get("checkpoint"):
+    if typed.mode == "eval" and not typed.checkpoint:
         raise ConfigError("mode=eval needs checkpoint=<path to a .pt file or a run folder>")
-    return cfg, run_dir
+    if typed.resume and run_dir is not None:
+        _check_budget(typed, run_dir)
+    return typed, run_dir
 
 
-def write_config(run_dir: Path, cfg: dict[str, Any]) -> None:
+def _check_budget(cfg: RunConfig, run_dir: Path) -> None:
+    """Refuse a resumed budget below the steps the run has done: training would stop at
+    once and the run's record (config.yaml, eval.json) be rewritten to the smaller one."""
+    last = run_dir / "checkpoints" / "last.pt"
+    if not last.is_file():
+        return
+    done = int(load_checkpoint(last)["ppo"]["global_step"])
+    if cfg.train.total_steps < done:
+        raise ConfigError(f"train.total_steps={cfg.train.total_steps} is below the {done} "
+                          f"steps {run_dir} has done; resume with train.total_steps >= "
+                          f"{done} to train longer")
+
+
+def write_config(run_dir: Path, cfg: RunConfig | Mapping[str, Any]) -> None:
+    """Write ``config.yaml`` (:meth:`RunConfig.to_dict`, in its key order) atomically."""
+    plain = cfg.to_dict() if isinstance(cfg, RunConfig) else dict(cfg)
     run_dir.mkdir(parents=True, exist_ok=True)
     tmp = run_dir / "config.yaml.tmp"
-    tmp.write_text(yaml.safe_dump(cfg, sort_keys=False))
+    tmp.write_text(yaml.safe_dump(plain, sort_keys=False))
     tmp.replace(run_dir / "config.yaml")
 
 
-def run_job(cfg: dict[str, Any], run_dir: Path, overrides: Sequence[str] = ()) -> dict[str, Any]:
+def run_job(cfg: Mapping[str, Any], run_dir: Path, overrides: Sequence[str] = ()
+            ) -> dict[str, Any]:
     """Validate ``cfg``, then train (or resume, or load for ``mode=eval``) and evaluate.
 
     Raises :class:`~blct.experiments.run_config.ConfigError` for a bad value and
@@ -157,21 +180,24 @@ def run_job(cfg: dict[str, Any], run_dir: Path, overrides: Sequence[str] = ()) -
     anything is
     written. Returns ``{"run_dir": ..., "eval": summary or None}``.
     """
-    cfg, resumed_dir = prepare(cfg, overrides, run_dir)
+    run, resumed_dir = prepare(cfg, overrides, run_dir)
     run_dir = resumed_dir or run_dir
-    if cfg.get("mode") == "eval":
-        ppo = evaluation_ppo(cfg, load_checkpoint(cfg["checkpoint"]))
-        write_config(run_dir, cfg)
+    if run.mode == "eval":
+        assert run.checkpoint is not None  # prepare refuses mode=eval without one
+        blob = load_checkpoint(run.checkpoint)
+        run = checkpoint_run_config(run, blob["config"], overrides)
+        ppo = evaluation_ppo(run, blob)
+        write_config(run_dir, run)
     else:
         last = run_dir / "checkpoints" / "last.pt"
-        if cfg.get("resume") and last.is_file():
+        if run.resume and last.is_file():
             load_checkpoint(last)  # unreadable: fail before config.yaml is touched
-        write_config(run_dir, cfg)
-        ppo = train(cfg, run_dir)
+        write_config(run_dir, run)
+        ppo = train(run, run_dir)
         best = run_dir / "checkpoints" / "best.pt"
         if best.exists():
-            ppo = evaluation_ppo(cfg, load_checkpoint(best))
-    summary = run_evaluation(ppo, cfg, run_dir) if cfg["eval"].get("enabled", True) else None
+            ppo = evaluation_ppo(run, load_checkpoint(best))
+    summary = run_evaluation(ppo, run, run_dir) if run.eval.enabled else None
     return {"run_dir": str(run_dir), "eval": summary}
 
 

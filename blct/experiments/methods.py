@@ -33,10 +33,11 @@ from blct.baselines import (
 )
 from blct.baselines.paths import PlanResult
 from blct.checkpoint import load_checkpoint
-from blct.config import SimParams, sim_params, world_params
+from blct.config import SimParams, world_params
 from blct.experiments.build import evaluation_ppo
 from blct.experiments.evaluate import evaluate, policy_controller
 from blct.experiments.paper import LABELS
+from blct.experiments.run_config import RunConfig
 from blct.lower.modes import policy_mode
 from blct.worlds import Controller, EvalResult
 
@@ -120,8 +121,8 @@ def _policy(method: str, scenario: str, checkpoint: str | Path):
     if saved["scenario"]["name"] != scenario:
         raise ValueError(f"{checkpoint} was trained on {saved['scenario']['name']!r}, "
                          f"not {scenario!r}")
-    cfg = {**saved, "device": "cpu"}
-    return evaluation_ppo(cfg, blob), sim_params(cfg), mode
+    cfg = RunConfig.from_dict({**saved, "device": "cpu"})
+    return evaluation_ppo(cfg, blob), cfg.sim, mode
 
 
 def run_policy(method: str, scenario: str, checkpoint: str | Path,

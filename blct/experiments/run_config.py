@@ -31,12 +31,17 @@ class ConfigError(ValueError):
 #: ``train.*`` keys that are not :class:`PPOConfig` fields.
 TRAIN_KEYS = ("total_steps", "num_envs", "hidden", "init_log_std", "eval_every",
               "val_instances", "checkpoint_every")
-#: :class:`PPOConfig` fields set elsewhere (``seed`` at the top, ``lower.projection_coef``).
-PPO_FIELDS_ELSEWHERE = ("seed", "projection_coef")
-PPO_TRAIN_FIELDS = tuple(f.name for f in fields(PPOConfig) if f.name not in PPO_FIELDS_ELSEWHERE)
+#: ``train.*`` keys that are :class:`PPOConfig` fields (its other two, ``seed`` and
+#: ``projection_coef``, are the run's ``seed`` and ``lower.projection_coef``: see
+#: :meth:`RunConfig.from_dict`, the one place a run's PPOConfig is built)
+PPO_TRAIN_FIELDS = tuple(f.name for f in fields(PPOConfig)
+                         if f.name not in ("seed", "projection_coef"))
 EVAL_KEYS = ("enabled", "gif", "instances", "worlds", "splits", "noise_seeds")
 TOP_KEYS = ("mode", "checkpoint", "resume", "resume_force", "seed", "device", "threads",
-            "sim", "eval", "lower", "train", "scenario")
+            "sim", "eval", "lower", "train", "scenario", "eval_use_checkpoint_config")
+#: seeds the run can use: the scenario registry draws training maps from non-negative
+#: seeds (:func:`blct.scenarios.training_params`) and torch's generators take 64 bits
+SEED_RANGE = (0, 2**63 - 1)
 #: What a resumed run may change without ``resume_force=true``: the budget (to train
 #: longer), the machine it runs on, and how it is evaluated. Anything else (scenario,
 #: lower level, hyperparameters, seed) would make the run a different experiment.
@@ -45,7 +50,7 @@ TOP_KEYS = ("mode", "checkpoint", "resume", "resume_force", "seed", "device", "t
 #: may have overridden (``scenario.pool_size=4``) without the user repeating it.
 CONFIG_GROUPS = ("scenario", "lower", "train", "sim")
 RESUME_MAY_CHANGE = ("resume", "resume_force", "mode", "checkpoint", "threads", "device",
-                     "eval", "train.total_steps")
+                     "eval", "train.total_steps", "eval_use_checkpoint_config")
 
 
 # ---------------------------------------------------------------------- lower group
@@ -99,7 +104,9 @@ class NLSLowerConfig:
     backend: str = "theseus"
     alpha: float = 1.0
     projection_coef: float = 0.0
-    solver: NLSSolverConfig = field(default_factory=NLSSolverConfig)
+    #: :class:`bilevel.NLSLayer` keyword options (:class:`NLSSolverConfig`'s by default;
+    #: ``lower.solver.*`` may set any other NLSLayer keyword too)
+    solver: Mapping[str, Any] = field(default_factory=lambda: asdict(NLSSolverConfig()))
 
 
 #: each ``lower`` group option's schema; its yaml file holds exactly ``asdict(schema())``
@@ -212,11 +219,12 @@ def validate(cfg: Mapping[str, Any]) -> None:
         raise ConfigError(f"scenario.hard_fraction must be a number in [0, 1], got {frac!r}")
     if cfg.get("mode", "train") not in ("train", "eval"):
         raise ConfigError(f"mode must be 'train' or 'eval', got {cfg.get('mode')!r}")
-    _int(cfg.get("seed", 0), "seed", low=-(2**63))
+    _int(cfg.get("seed", 0), "seed", *SEED_RANGE)
     _int(cfg.get("threads", 1), "threads")
     resolve_device(cfg.get("device", "cpu"))
-    if not isinstance(cfg.get("resume_force", False), bool):
-        raise ConfigError(f"resume_force must be true or false, got {cfg['resume_force']!r}")
+    for key in ("resume_force", "eval_use_checkpoint_config"):
+        if not isinstance(cfg.get(key, False), bool):
+            raise ConfigError(f"{key} must be true or false, got {cfg[key]!r}")
 
     validate_lower(dict(cfg.get("lower") or {}))
 
@@ -233,12 +241,7 @@ def validate(cfg: Mapping[str, Any]) -> None:
     ls = train.get("init_log_std")
     if isinstance(ls, bool) or not isinstance(ls, int | float) or not math.isfinite(ls):
         raise ConfigError(f"train.init_log_std must be a finite number, got {ls!r}")
-    try:
-        PPOConfig(**{k: train[k] for k in PPO_TRAIN_FIELDS if k in train},
-                  seed=int(cfg.get("seed", 0)),
-                  projection_coef=float(cfg["lower"].get("projection_coef", 0.0)))
-    except (TypeError, ValueError) as exc:
-        raise ConfigError(str(exc).replace("PPOConfig.", "train.")) from exc
+    _ppo_config(train, cfg)
 
     ev = dict(cfg.get("eval") or {})
     _unknown(ev, EVAL_KEYS, "eval")
@@ -259,6 +262,118 @@ def validate(cfg: Mapping[str, Any]) -> None:
         SimParams.from_dict(cfg.get("sim") or {})
     except (TypeError, ValueError) as exc:
         raise ConfigError(f"sim: {exc}") from exc
+
+
+def _ppo_config(train: Mapping[str, Any], cfg: Mapping[str, Any]) -> PPOConfig:
+    """The run's :class:`PPOConfig`: the ``train.*`` PPO fields, the run's ``seed`` and
+    the lower level's ``projection_coef`` (a property of the lower level, so its key is
+    ``lower.projection_coef``; PPO applies it)."""
+    try:
+        return PPOConfig(**{k: train[k] for k in PPO_TRAIN_FIELDS if k in train},
+                         seed=int(cfg.get("seed", 0)),
+                         projection_coef=float((cfg.get("lower") or {}).get("projection_coef",
+                                                                            0.0)))
+    except (TypeError, ValueError) as exc:
+        raise ConfigError(str(exc).replace("PPOConfig.", "train.")) from exc
+
+
+# ---------------------------------------------------------------------- the typed config
+@dataclass(frozen=True)
+class ScenarioConfig:
+    """``scenario``: which generator, the training pool's size and hard-regime share."""
+
+    name: str
+    pool_size: int = 1
+    hard_fraction: float = 0.0
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """``train``: the budget, the network and the record's cadence; ``ppo`` holds every
+    :class:`PPOConfig` field (``seed`` and ``lower.projection_coef`` included)."""
+
+    total_steps: int
+    num_envs: int
+    hidden: tuple[int, ...]
+    init_log_std: float
+    eval_every: int
+    val_instances: int
+    checkpoint_every: int
+    ppo: PPOConfig
+
+
+@dataclass(frozen=True)
+class EvalConfig:
+    """``eval``: the final evaluation (``instances=None``: the whole test set)."""
+
+    enabled: bool = True
+    gif: bool = True
+    instances: int | None = None
+    worlds: tuple[str, ...] = ()
+    splits: tuple[str, ...] = ()
+    noise_seeds: int = 3
+
+
+LowerConfig = NoLowerConfig | QPLowerConfig | NLSLowerConfig
+
+
+@dataclass(frozen=True)
+class RunConfig:
+    """A run's whole configuration, typed: built once, by :meth:`from_dict`, from Hydra's
+    resolved dict or a saved ``config.yaml``, and passed as this object to everything a
+    job runs. :meth:`to_dict` is the dict it was built from (key order included), which
+    is what ``config.yaml`` and a checkpoint's ``config`` hold."""
+
+    scenario: ScenarioConfig
+    lower: LowerConfig
+    train: TrainConfig
+    sim: SimParams
+    eval: EvalConfig
+    mode: str = "train"
+    checkpoint: str | None = None
+    resume: str | None = None
+    resume_force: bool = False
+    eval_use_checkpoint_config: bool = False
+    seed: int = 0
+    device: str = "cpu"
+    threads: int = 1
+    source: Mapping[str, Any] = field(default_factory=dict, compare=False, repr=False)
+
+    @classmethod
+    def from_dict(cls, cfg: Mapping[str, Any]) -> RunConfig:
+        """Validate a resolved run config (:func:`validate`: :class:`ConfigError` naming
+        the first bad key) and build its typed form."""
+        validate(cfg)
+        scen, tr, ev = cfg["scenario"], cfg["train"], dict(cfg.get("eval") or {})
+        low = dict(cfg.get("lower") or {})
+        if low.get("name") == "nls" and "solver" in low:
+            low["solver"] = dict(low["solver"] or {})
+        instances = ev.get("instances")
+        return cls(
+            scenario=ScenarioConfig(scen["name"], int(scen.get("pool_size", 1)),
+                                    float(scen.get("hard_fraction", 0.0))),
+            lower=LOWER_CONFIGS[low["name"]](**low),
+            train=TrainConfig(int(tr["total_steps"]), int(tr["num_envs"]),
+                              tuple(int(h) for h in tr["hidden"]), float(tr["init_log_std"]),
+                              int(tr["eval_every"]), int(tr["val_instances"]),
+                              int(tr["checkpoint_every"]), _ppo_config(tr, cfg)),
+            sim=SimParams.from_dict(cfg.get("sim") or {}),
+            eval=EvalConfig(bool(ev.get("enabled", True)), bool(ev.get("gif", True)),
+                            None if instances is None else int(instances),
+                            tuple(ev.get("worlds") or ()), tuple(ev.get("splits") or ()),
+                            int(ev.get("noise_seeds", 3))),
+            mode=str(cfg.get("mode", "train")),
+            checkpoint=None if cfg.get("checkpoint") is None else str(cfg["checkpoint"]),
+            resume=None if cfg.get("resume") is None else str(cfg["resume"]),
+            resume_force=bool(cfg.get("resume_force", False)),
+            eval_use_checkpoint_config=bool(cfg.get("eval_use_checkpoint_config", False)),
+            seed=int(cfg.get("seed", 0)), device=str(cfg.get("device", "cpu")),
+            threads=int(cfg.get("threads", 1)), source=copy.deepcopy(dict(cfg)),
+        )
+
+    def to_dict(self) -> dict[str, Any]:
+        """The plain dict this config was built from (``config.yaml``'s content)."""
+        return copy.deepcopy(dict(self.source))
 
 
 # ---------------------------------------------------------------------- resume

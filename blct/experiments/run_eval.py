@@ -14,9 +14,9 @@ import torch
 
 from bilevel.rl.ppo import PPO
 from blct import scenarios
-from blct.config import sim_params
 from blct.experiments.build import make_eval_sim
 from blct.experiments.evaluate import evaluate, policy_controller
+from blct.experiments.run_config import RunConfig
 from blct.lower.modes import lower_context, policy_mode
 from blct.worlds import EvalResult
 
@@ -55,7 +55,7 @@ def write_json(path: Path, data: Any) -> None:
     tmp.replace(path)
 
 
-def run_evaluation(ppo: PPO, cfg: dict[str, Any], run_dir: Path) -> dict[str, Any]:
+def run_evaluation(ppo: PPO, cfg: RunConfig, run_dir: Path) -> dict[str, Any]:
     """Evaluate on the scenario's test set; write ``eval.json`` and ``timing.json``.
 
     The top-level figures are the run's own world (its ``sim`` config) on the standard
@@ -64,23 +64,27 @@ def run_evaluation(ppo: PPO, cfg: dict[str, Any], run_dir: Path) -> dict[str, An
     ``eval.noise_seeds`` seeds (:func:`blct.experiments.robustness.robustness_report`). Returns the
     summary (outcomes and timing together, as printed by the command)."""
     torch.set_num_threads(1)  # planning time is defined on one thread (DESIGN §5)
-    name = cfg["scenario"]["name"]
-    k = (cfg.get("eval") or {}).get("instances")
+    name = cfg.scenario.name
+    k = cfg.eval.instances
     layouts = scenarios.test_set(name)[: int(k)] if k else None
     # the context the policy's lower level needs (a checkpoint's, in mode=eval)
-    context = getattr(ppo.env, "context_kind", lower_context(cfg["lower"]))
+    context = getattr(ppo.env, "context_kind", lower_context(cfg.lower))
     # What is measured is what is deployed: the onboard controller (blct.controller), where
     # it implements the run's lower level; the PPO policy otherwise (lower=nls, brake).
     from blct.controller import onboard_evaluation
 
-    onboard = onboard_evaluation(ppo, cfg)
+    onboard = onboard_evaluation(ppo, cfg.sim, cfg.lower)
     make = onboard if onboard is not None else (lambda: policy_controller(ppo))
-    result: EvalResult = evaluate(make(), name, sim_params(cfg),
-                                  instances=layouts, device=cfg.get("device", "cpu"),
+    result: EvalResult = evaluate(make(), name, cfg.sim,
+                                  instances=layouts, device=cfg.device,
                                   context=context)
     everything = result.summary()
-    summary = {"scenario": cfg["scenario"]["name"], "lower": policy_mode(cfg["lower"]),
+    summary: dict[str, Any] = {"scenario": name, "lower": policy_mode(cfg.lower),
                "controller": "onboard" if onboard is not None else "policy",
+               # mode=eval: whether the checkpoint's own lower level and network were used
+               # over what the command line asked (issue 28: never silently)
+               **({"eval_use_checkpoint_config": cfg.eval_use_checkpoint_config}
+                  if cfg.mode == "eval" else {}),
                **{k: v for k, v in everything.items() if k not in EVAL_TIMING_KEYS}}
     summary["per_instance"] = {
         "success": result.success.tolist(),
@@ -93,24 +97,22 @@ def run_evaluation(ppo: PPO, cfg: dict[str, Any], run_dir: Path) -> dict[str, An
               **{k: everything[k] for k in EVAL_TIMING_KEYS},
               "per_instance": {"planning_time_s": result.planning_time.tolist(),
                                "decisions": result.decisions.tolist()}}
-    ev = cfg.get("eval") or {}
-    worlds, splits = list(ev.get("worlds") or []), list(ev.get("splits") or [])
+    worlds, splits = list(cfg.eval.worlds), list(cfg.eval.splits)
     if worlds and splits:
         from blct.experiments.robustness import robustness_report
 
         summary["robustness"] = robustness_report(
-            make, name, sim_params(cfg), worlds, splits,
-            seeds=range(int(ev.get("noise_seeds", 3))),
-            instances=int(k) if k else None, context=context, device=cfg.get("device", "cpu"))
+            make, name, cfg.sim, worlds, splits, seeds=range(cfg.eval.noise_seeds),
+            instances=int(k) if k else None, context=context, device=cfg.device)
     write_json(run_dir / "eval.json", summary)
     write_json(run_dir / "timing.json", timing)
-    if cfg.get("eval", {}).get("gif", True):
+    if cfg.eval.gif:
         write_test_gif(ppo, cfg, run_dir / "episode.gif", context, onboard)
-    torch.set_num_threads(int(cfg.get("threads", 1)))
+    torch.set_num_threads(cfg.threads)
     return {**summary, **{k: everything[k] for k in EVAL_TIMING_KEYS}}
 
 
-def write_test_gif(ppo: PPO, cfg: dict[str, Any], path: Path, context: str | None = None,
+def write_test_gif(ppo: PPO, cfg: RunConfig, path: Path, context: str | None = None,
                    onboard: Any = None) -> None:
     """Roll out the policy on test instance 0 and write the frames to a GIF: through the
     onboard controller ``onboard`` (a :class:`blct.controller.evaluation.OnboardEvaluation`) when
@@ -119,4 +121,4 @@ def write_test_gif(ppo: PPO, cfg: dict[str, Any], path: Path, context: str | Non
 
     controller = onboard() if onboard is not None else policy_controller(ppo)
     write_episode_gif(make_eval_sim(cfg, 1, context), controller, path, seed=0,
-                      layouts=scenarios.test_set(cfg["scenario"]["name"])[:1])
+                      layouts=scenarios.test_set(cfg.scenario.name)[:1])

@@ -8,7 +8,7 @@ the same bytes), ``timing.csv`` (wall time and throughput per iteration), ``chec
 ``learning_curve.png`` / ``episode.gif``.
 
 Reproducibility: :func:`seed_everything` runs before anything random is built (the
-policy's initial weights included). Resume (:func:`train` with ``cfg["resume"]``) restores
+policy's initial weights included). Resume (:func:`train` with ``cfg.resume``) restores
 the checkpoint's generators and simulator state, truncates ``metrics.csv`` /
 ``timing.csv`` to the checkpoint's iteration, continues the wall clock, and purges the
 TensorBoard steps after it, so an interrupted run ends with the record of an
@@ -25,7 +25,6 @@ import csv
 import math
 import time
 from pathlib import Path
-from typing import Any
 
 import torch
 from tqdm import tqdm
@@ -40,6 +39,7 @@ from blct.experiments.build import (
     validation_set,
 )
 from blct.experiments.evaluate import evaluate, policy_controller
+from blct.experiments.run_config import RunConfig
 from blct.lower.modes import lower_context
 
 __all__ = ["TIMING_KEYS", "train", "read_metrics", "write_metrics", "plot_learning_curve"]
@@ -49,44 +49,44 @@ __all__ = ["TIMING_KEYS", "train", "read_metrics", "write_metrics", "plot_learni
 TIMING_KEYS = ("fps", "time/collect", "time/update", "wall_time_s")
 
 
-def train(cfg: dict[str, Any], run_dir: Path) -> PPO:
+def train(cfg: RunConfig, run_dir: Path) -> PPO:
     """Train (or resume) per ``cfg``; returns the PPO object holding the last policy.
 
-    With ``cfg["resume"]`` it continues from the run folder's ``checkpoints/last.pt``
+    With ``cfg.resume`` it continues from the run folder's ``checkpoints/last.pt``
     (from scratch in that folder when none was written yet); the record is truncated to
     the iteration it continues from.
     """
-    torch.set_num_threads(int(cfg.get("threads", 1)))
-    seed_everything(int(cfg["seed"]))
+    torch.set_num_threads(cfg.threads)
+    seed_everything(cfg.seed)
     sim = make_training_sim(cfg)
     ppo = PPO(build_policy(cfg, sim), sim, ppo_config(cfg))
     ckpt_dir = run_dir / "checkpoints"
     best = (-math.inf, -math.inf)
     wall_before = 0.0
-    resumed = bool(cfg.get("resume")) and (ckpt_dir / "last.pt").is_file()
+    resumed = bool(cfg.resume) and (ckpt_dir / "last.pt").is_file()
     if resumed:
         blob = load_checkpoint(ckpt_dir / "last.pt")
         restore(ppo, blob, cfg)
         best = tuple(blob.get("best_key", best))
         wall_before = float(blob.get("wall_time_s", 0.0))
-    total = int(cfg["train"]["total_steps"])
+    total = cfg.train.total_steps
     ppo.total_steps = total
     validation = validation_set(cfg)
-    every = int(cfg["train"]["eval_every"])
+    every = cfg.train.eval_every
     metrics_path, timing_path = run_dir / "metrics.csv", run_dir / "timing.csv"
     done = ppo.iteration  # rows after the checkpoint belong to work that is redone
     history = [r for r in read_metrics(metrics_path) if r.get("iteration", 0) <= done]
     timing = [r for r in read_metrics(timing_path) if r.get("iteration", 0) <= done]
-    if not cfg.get("resume"):
+    if not cfg.resume:
         history, timing = [], []
-    writer = _tensorboard(run_dir, purge_step=ppo.global_step if cfg.get("resume") else None)
+    writer = _tensorboard(run_dir, purge_step=ppo.global_step if cfg.resume else None)
     bar = tqdm(total=total, initial=min(ppo.global_step, total), unit="step",
-               desc=f"train {cfg['scenario']['name']}", dynamic_ncols=True)
+               desc=f"train {cfg.scenario.name}", dynamic_ncols=True)
     smoothed = history[-1].get("episode/success_smoothed", math.nan) if history else math.nan
     start = time.perf_counter() - wall_before
 
     def checkpoint(name: str) -> None:
-        save_checkpoint(ckpt_dir / name, ppo, cfg,
+        save_checkpoint(ckpt_dir / name, ppo, cfg.to_dict(),
                         {"best_key": list(best), "wall_time_s": time.perf_counter() - start})
 
     while ppo.global_step < total:
@@ -100,9 +100,9 @@ def train(cfg: dict[str, Any], run_dir: Path) -> PPO:
         if ppo.iteration % every == 0 or last:
             # Held-out validation maps (a training-generator stream, not the test set)
             # choose the best checkpoint: training success is too noisy for that.
-            val = evaluate(policy_controller(ppo), cfg["scenario"]["name"], sim.params,
-                           instances=validation, device=cfg.get("device", "cpu"),
-                           context=lower_context(cfg["lower"])).summary()
+            val = evaluate(policy_controller(ppo), cfg.scenario.name, sim.params,
+                           instances=validation, device=cfg.device,
+                           context=lower_context(cfg.lower)).summary()
             stats["val/success_rate"] = val["success_rate"]
             stats["val/execution_time_s"] = val["execution_time_s"]
             key = (val["success_rate"], -val["execution_time_s"]
@@ -122,7 +122,7 @@ def train(cfg: dict[str, Any], run_dir: Path) -> PPO:
         bar.update(min(ppo.global_step, total) - bar.n)
         bar.set_postfix(sps=f"{stats.get('fps', 0):.0f}", success=f"{smoothed:.2f}",
                         val=f"{best[0]:.2f}")
-        if ppo.iteration % int(cfg["train"]["checkpoint_every"]) == 0 or last:
+        if ppo.iteration % cfg.train.checkpoint_every == 0 or last:
             checkpoint("last.pt")
     bar.close()
     if not (ckpt_dir / "last.pt").is_file():

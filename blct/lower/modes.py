@@ -4,6 +4,7 @@ and the onboard controller alike."""
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from typing import Any, cast
 
 from bilevel.rl.policy import Mode
@@ -13,11 +14,16 @@ __all__ = ["LOWER_MODES", "policy_mode", "lower_context"]
 LOWER_MODES = ("detached", "straight_through", "implicit")
 
 
-def policy_mode(lower: dict[str, Any]) -> Mode:
-    """The :class:`BilevelPolicy` mode a ``lower`` config asks for (validated)."""
-    if lower["name"] == "none":
+def _get(lower: Any, key: str) -> Any:
+    return lower[key] if isinstance(lower, Mapping) else getattr(lower, key)
+
+
+def policy_mode(lower: Any) -> Mode:
+    """The :class:`BilevelPolicy` mode a ``lower`` config asks for (validated): the typed
+    one of a run (``RunConfig.lower``) or the dict a saved checkpoint holds."""
+    if _get(lower, "name") == "none":
         return "none"
-    gradient = lower["gradient"]
+    gradient = _get(lower, "gradient")
     if gradient not in LOWER_MODES:
         raise ValueError(
             f"lower.gradient={gradient!r} is not valid; choose one of {LOWER_MODES} "
@@ -26,6 +32,7 @@ def policy_mode(lower: dict[str, Any]) -> Mode:
     return cast(Mode, gradient)  # one of LOWER_MODES, checked above
 
 
-def lower_context(lower: dict[str, Any]) -> str:
-    """The simulator context (``DQCTSim(context=...)``) a ``lower`` config needs."""
-    return "nls" if lower["name"] == "nls" else "qp"
+def lower_context(lower: Any) -> str:
+    """The simulator context (``DQCTSim(context=...)``) a ``lower`` config (typed or a
+    dict) needs."""
+    return "nls" if _get(lower, "name") == "nls" else "qp"
