@@ -107,11 +107,6 @@ class LowerParams:
     # its approach speed per step, so rows with α > g can become infeasible a step later
     # (blct.lower.robust.barrier_rate); no-op in the ideal world
     lag_rate: bool = True
-    # the objective for the executed velocity too: the command whose lag response
-    # (1 − g)·u + g·v(z) is nearest the desired one, i.e. lag compensation within the
-    # velocity limits (blct.lower.robust.lag_map); no-op in the ideal world. Off by default:
-    # measured, no gain: docs/robustness.md ("Tried: compensating the lag in the objective")
-    lag_objective: bool = False
 
     def __post_init__(self) -> None:
         _positive(self, "alpha", "d_safe", "yaw_weight", "omega_payload_max")
@@ -119,9 +114,6 @@ class LowerParams:
         if not isinstance(self.lag_rate, bool):
             raise ValueError(
                 f"LowerParams.lag_rate must be true or false, got {self.lag_rate!r}")
-        if not isinstance(self.lag_objective, bool):
-            raise ValueError(
-                f"LowerParams.lag_objective must be true or false, got {self.lag_objective!r}")
         if not isinstance(self.brake, bool):
             raise ValueError(f"LowerParams.brake must be true or false, got {self.brake!r}")
         if not isinstance(self.predict_lag, bool):
@@ -217,6 +209,8 @@ class SimParams:
                                else LocomotionParams.from_dict(value))
             elif key in nested:
                 sub = nested[key]
+                if key == "lower":
+                    value = _without_removed_lower(value)
                 sub_valid = {f.name for f in fields(sub)}
                 bad = set(value) - sub_valid
                 if bad:
@@ -233,6 +227,22 @@ class SimParams:
         out = asdict(self)
         out["locomotion"] = self.locomotion.to_dict()
         return out
+
+
+#: ``sim.lower`` options removed after they were measured as no gain (docs/robustness.md),
+#: with the value every stored run that predates the removal holds: such a run's
+#: ``config.yaml`` / checkpoint still reads, anything else names the removal
+REMOVED_LOWER = {"lag_objective": False}
+
+
+def _without_removed_lower(lower: Any) -> dict[str, Any]:
+    out = dict(lower)
+    for key, off in REMOVED_LOWER.items():
+        if key in out:
+            if out.pop(key) != off:
+                raise ValueError(f"sim.lower.{key} was removed (measured no gain: "
+                                 "docs/robustness.md); drop the override")
+    return out
 
 
 def sim_params(cfg: dict[str, Any]) -> SimParams:

@@ -238,3 +238,14 @@ def test_the_typed_config_is_built_once_and_gives_back_its_dict():
     assert RunConfig.from_dict(yaml.safe_load(text)) == cfg
     with pytest.raises(ConfigError, match=r"train\.hidden"):
         RunConfig.from_dict({**plain, "train": {**plain["train"], "hidden": []}})
+
+
+def test_the_removed_lag_objective_reads_in_stored_runs_and_is_refused_when_on():
+    """sim.lower.lag_objective was removed (measured no gain, docs/robustness.md): a stored
+    run's ``false`` still reads, ``true`` names the removal."""
+    plain = compose(BASE)
+    old = {**plain["sim"], "lower": {**plain["sim"]["lower"], "lag_objective": False}}
+    assert SimParams.from_dict(old) == SimParams.from_dict(plain["sim"])
+    on = {**plain, "sim": {**old, "lower": {**old["lower"], "lag_objective": True}}}
+    with pytest.raises(ConfigError, match=r"sim\.lower\.lag_objective was removed"):
+        RunConfig.from_dict(on)

@@ -390,7 +390,4 @@ class DQCTLowerLevel:
     def __call__(self, y: Tensor, context: Mapping[str, Tensor]) -> QP:
         W = self.W.to(device=y.device, dtype=y.dtype)
         G, h = context["G"].to(y.dtype), context["h"].to(y.dtype)
-        if "M" in context:  # lower.lag_objective: ‖W(M z + m − y)‖² (blct.lower.robust)
-            M, m = context["M"].to(y.dtype), context["m"].to(y.dtype)
-            return QP.least_squares(W @ M, (y - m) @ W.T, G, h)
         return QP.least_squares(W, y @ W.T, G, h)

@@ -37,13 +37,6 @@ default) writes every barrier row with ``α_eff = min(α, g_min)`` (:func:`barri
 the rows stay satisfiable a step later (recursive feasibility). It is applied where the
 rows are written (torch and compiled builders, the onboard controller), not here.
 
-Lag compensation (``lower.lag_objective``, off by default): the QP's objective, too, can
-be written for the executed command, ``‖W(M z + m − y)‖²`` instead of ``‖W(z − y)‖²``
-(:class:`blct.lower.qp.DQCTLowerLevel` reads ``M``, ``m`` from the context): the command
-whose lag response is nearest the policy's desired velocity, within the velocity limits —
-a lead on the lagged robots that the limits cap (from rest no command beats the limit, so
-the start-up lag stays). The context then also carries ``M (N, 5, 5)`` and ``m (N, 5)``.
-
 The adjustment is applied to the context the simulator hands the policy (after either the
 torch or the compiled builder wrote the rows, so the kernels are unchanged); the context
 keeps its keys ``G``, ``h``. Rows that do not bind (``G`` = 0, ``h`` = H_CAP) stay as
@@ -84,7 +77,7 @@ from blct.model.kinematics import robot_velocity_matrix, unit
 def active(params: SimParams) -> bool:
     """Whether :func:`adjust_context` changes anything for these parameters."""
     low = params.lower
-    return bool(((low.predict_lag or low.lag_objective) and _has_lag(params))
+    return bool((low.predict_lag and _has_lag(params))
                 or tube_margin(params) > 0 or braking_deceleration(params) > 0)
 
 
@@ -177,8 +170,7 @@ def lag_map(state: Tensor, u: Tensor, params: SimParams) -> tuple[Tensor, Tensor
 def adjust_context(context: Mapping[str, Tensor], state: Tensor, u: Tensor,
                    params: SimParams) -> dict[str, Tensor]:
     """The context with its barrier rows (``G``, ``h`` from ``N_VELOCITY_ROWS``) written for the
-    executed command (``lower.predict_lag``) and tightened by the tube (``lower.tube``),
-    plus the lag map ``M``, ``m`` for the objective (``lower.lag_objective``);
+    executed command (``lower.predict_lag``) and tightened by the tube (``lower.tube``);
     ``state (N, 5)`` the poses the rows are for, ``u (N, 2, 3)`` the robots' lag states.
     Returns a copy of ``context`` when none applies."""
     if not active(params):
@@ -198,11 +190,8 @@ def adjust_context(context: Mapping[str, Tensor], state: Tensor, u: Tensor,
         gap = speed * (params.dt / alpha)
         cap = torch.sqrt(2.0 * a_brake * gap.clamp_min(0))
         hb = torch.where(gap > 0, torch.minimum(speed, cap), speed) + tube_rhs
-    lag: tuple[Tensor, Tensor] | None = None
-    if _has_lag(params) and (params.lower.predict_lag or params.lower.lag_objective):
-        lag = lag_map(state.to(G.dtype), u, params)
-    if params.lower.predict_lag and lag is not None:
-        M, m = lag
+    if params.lower.predict_lag and _has_lag(params):
+        M, m = lag_map(state.to(G.dtype), u, params)
         hb = hb - torch.einsum("nrc,nc->nr", Gb, m)
         Gb = torch.einsum("nrc,ncj->nrj", Gb, M)
     if margin > 0:
@@ -211,6 +200,4 @@ def adjust_context(context: Mapping[str, Tensor], state: Tensor, u: Tensor,
     out = dict(context)
     out["G"] = torch.cat([G[:, :N_VELOCITY_ROWS], Gb], 1)
     out["h"] = torch.cat([h[:, :N_VELOCITY_ROWS], hb], 1)
-    if params.lower.lag_objective and lag is not None:
-        out["M"], out["m"] = lag
     return out

@@ -30,7 +30,6 @@ lower:
   tube: 1.0           # noise tube k: keep d_safe + k·Δt·σ_v from walls (blct.lower.robust)
   brake: false        # cap approach speeds at the braking distance of the preset's accel. limit
   lag_rate: true      # cap alpha at the preset's per-step lag response 1 - exp(-dt/tau) (blct.lower.robust)
-  lag_objective: false # objective for the executed (lagged) velocity: lag compensation (blct.lower.robust)
 reward:
   time_penalty: 0.02
   progress: 10.0
