@@ -43,7 +43,7 @@ TIMING_KEYS = ("fps", "time/collect", "time/update", "wall_time_s",
                *PPO.PROJECTION_TIMING_KEYS)
 
 
-def policy_mode(mode: str) -> str:
+def policy_gradient(mode: str) -> str:
     if mode not in MODES:
         raise ValueError(f"unknown mode {mode!r}; choose one of {MODES}")
     return "implicit" if mode == "implicit_penalty" else mode
@@ -63,18 +63,18 @@ def make_env(task: Task, num_envs: int, mode: str) -> ConstraintMonitor:
 
 
 def make_layer(task: Task, mode: str) -> Any:
-    gradient = "implicit" if policy_mode(mode) == "implicit" else "detached"
+    gradient = "implicit" if policy_gradient(mode) == "implicit" else "detached"
     return BallLayer(gradient) if task.layer_kind == "ball" else QPLayer("native", gradient)
 
 
 def build(cfg: dict[str, Any]) -> tuple[Task, PPO, ConstraintMonitor]:
     """Task, PPO (policy + training env) and evaluation env of a configuration."""
     mode = cfg["mode"]
-    pmode = policy_mode(mode)
+    pmode = policy_gradient(mode)
     task = make_task_from(cfg)
     env = make_env(task, int(cfg["num_envs"]), mode)
     policy = BilevelPolicy(
-        env.obs_dim, env.act_dim, None if pmode == "none" else task.lower, mode=pmode,
+        env.obs_dim, env.act_dim, None if pmode == "none" else task.lower, gradient=pmode,
         layer=make_layer(task, mode), hidden=tuple(cfg["hidden"]),
         init_log_std=float(cfg["init_log_std"]), aux_dim=task.aux_dim,
     )

@@ -73,7 +73,7 @@ def run(args: argparse.Namespace, seed: int) -> BenchResult:
     env = GymVectorAdapter.make("Pendulum-v1", num_envs=args.num_envs)
     eval_env = GymVectorAdapter.make("Pendulum-v1", num_envs=args.eval_episodes)
     policy = BilevelPolicy(
-        env.obs_dim, env.act_dim, mode="none", hidden=tuple(args.hidden),
+        env.obs_dim, env.act_dim, gradient="none", hidden=tuple(args.hidden),
         init_log_std=args.init_log_std, action_scale=env.action_high,
     )
     config = PPOConfig(

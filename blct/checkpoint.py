@@ -11,7 +11,7 @@ from typing import Any
 import torch
 
 from bilevel.rl.ppo import PPO
-from blct.lower.modes import policy_mode
+from blct.lower.modes import policy_gradient
 
 __all__ = ["CHECKPOINT_VERSION", "CheckpointError", "save_checkpoint", "load_checkpoint",
            "check_checkpoint", "restore"]
@@ -77,10 +77,10 @@ def restore(ppo: PPO, blob: dict[str, Any], cfg: Any) -> None:
     if list(saved["train"]["hidden"]) != list(cfg.train.hidden):
         raise CheckpointError(f"checkpoint has train.hidden={saved['train']['hidden']}, "
                               f"config asks for {list(cfg.train.hidden)}")
-    if policy_mode(saved["lower"]) != policy_mode(cfg.lower):
+    if policy_gradient(saved["lower"]) != policy_gradient(cfg.lower):
         raise CheckpointError(
-            f"checkpoint was trained with lower mode {policy_mode(saved['lower'])!r}, "
-            f"config asks for {policy_mode(cfg.lower)!r}"
+            f"checkpoint was trained with lower mode {policy_gradient(saved['lower'])!r}, "
+            f"config asks for {policy_gradient(cfg.lower)!r}"
         )
     try:
         ppo.load_state_dict(blob["ppo"])

@@ -36,8 +36,8 @@ def test_action_is_the_first_act_dim_entries_and_matches_the_exact_projection():
     torch.manual_seed(0)
     y = 2 * torch.randn(64, 3)
     layer = QPLayer("native", "detached")
-    aux = BilevelPolicy(5, 3, l1_auxiliary, mode="detached", layer=layer, aux_dim=3)
-    exact = BilevelPolicy(5, 3, l1_facets, mode="detached", layer=layer)
+    aux = BilevelPolicy(5, 3, l1_auxiliary, gradient="detached", layer=layer, aux_dim=3)
+    exact = BilevelPolicy(5, 3, l1_facets, gradient="detached", layer=layer)
     za, info = aux.project(y, None)
     zf, _ = exact.project(y, None)
     assert za.shape == (64, 3) and bool((info.status == 0).all())
@@ -47,7 +47,7 @@ def test_action_is_the_first_act_dim_entries_and_matches_the_exact_projection():
 
 def test_act_and_evaluate_with_auxiliaries_in_implicit_mode():
     torch.manual_seed(1)
-    policy = BilevelPolicy(5, 3, l1_auxiliary, mode="implicit", aux_dim=3,
+    policy = BilevelPolicy(5, 3, l1_auxiliary, gradient="implicit", aux_dim=3,
                            action_scale=3.0)
     obs = torch.randn(16, 5)
     step = policy.act(obs, None)
@@ -59,7 +59,7 @@ def test_act_and_evaluate_with_auxiliaries_in_implicit_mode():
 
 
 def test_size_mismatch_is_refused_with_the_reason():
-    policy = BilevelPolicy(5, 3, l1_auxiliary, mode="detached",
+    policy = BilevelPolicy(5, 3, l1_auxiliary, gradient="detached",
                            layer=QPLayer("native", "detached"))
     with pytest.raises(ValueError, match="aux_dim"):
         policy.project(torch.zeros(2, 3), None)

@@ -59,7 +59,7 @@ def test_policy_executes_feasible_actions_in_every_mode():
     obs = torch.randn(32, 4)
     for mode in ("detached", "straight_through", "implicit"):
         layer = BallLayer("implicit" if mode == "implicit" else "detached")
-        policy = BilevelPolicy(4, 2, lambda y, ctx: BallProblem(y, 0.05**0.5), mode=mode,
+        policy = BilevelPolicy(4, 2, lambda y, ctx: BallProblem(y, 0.05**0.5), gradient=mode,
                                layer=layer, init_log_std=0.0)
         step = policy.act(obs, None)
         assert float((step.action**2).sum(-1).max()) <= 0.05 + 1e-7, mode

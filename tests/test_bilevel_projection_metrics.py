@@ -20,7 +20,7 @@ KEYS = ("projection/changed_frac", "projection/distance_mean", "projection/dista
 def make(mode: str, metrics: bool) -> PPO:
     torch.manual_seed(0)
     env = PointEnv(8, seed=0)
-    policy = BilevelPolicy(4, 2, None if mode == "none" else point_lower, mode=mode,
+    policy = BilevelPolicy(4, 2, None if mode == "none" else point_lower, gradient=mode,
                            hidden=(16,), init_log_std=0.5)
     config = PPOConfig(num_steps=8, num_minibatches=2, update_epochs=1, seed=0)
     return PPO(policy, env, config, projection_metrics=metrics)

@@ -34,9 +34,11 @@ def evaluate(tmp_path: Path, ckpt: Path, *overrides: str) -> Path:
 
 
 @pytest.mark.parametrize("override,named", [
-    ("lower=none", r"lower\.name.*'none'.*'qp'"),
-    ("lower.gradient=implicit", r"gradient.*'implicit'.*'detached'"),
-    ("train.hidden=[16]", r"train\.hidden.*\[16\].*\[32, 32\]"),
+    ("lower=none", r"lower\.name: checkpoint has 'qp', command line asks for 'none'"),
+    ("lower.gradient=implicit",
+     r"lower\.gradient: checkpoint has 'detached', command line asks for 'implicit'"),
+    ("train.hidden=[16]", r"train\.hidden: checkpoint has \[32, 32\], command line asks "
+                          r"for \[16\]"),
 ])
 def test_a_mismatch_is_refused_naming_both(tmp_path: Path, qp_checkpoint: Path,
                                            override: str, named: str):

@@ -70,7 +70,7 @@ def test_user_lower_level_plugs_into_policy_and_ppo():
     assert isinstance(layer, LowerLevel)
     torch.manual_seed(0)
     env = PointEnv(8, seed=0)
-    policy = BilevelPolicy(env.obs_dim, env.act_dim, lower=box_builder, mode="implicit",
+    policy = BilevelPolicy(env.obs_dim, env.act_dim, lower=box_builder, gradient="implicit",
                            layer=layer, hidden=(16, 16))
     ppo = PPO(policy, env, PPOConfig(num_steps=8, num_minibatches=4, update_epochs=2,
                                      anneal_lr=False, seed=0))
@@ -93,4 +93,4 @@ def test_implicit_mode_refuses_a_detached_user_layer():
         gradient = "detached"
 
     with pytest.raises(ValueError, match="implicit"):
-        BilevelPolicy(4, 2, lower=box_builder, mode="implicit", layer=Detached())
+        BilevelPolicy(4, 2, lower=box_builder, gradient="implicit", layer=Detached())

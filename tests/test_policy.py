@@ -43,7 +43,7 @@ class Projection:
 
 def make_policy(mode: str, seed: int = 0, scale: float = 1.0, **kw) -> BilevelPolicy:
     torch.manual_seed(seed)
-    policy = BilevelPolicy(OBS, ACT, Projection(), mode=mode, hidden=(16,), **kw).double()
+    policy = BilevelPolicy(OBS, ACT, Projection(), gradient=mode, hidden=(16,), **kw).double()
     # A larger output layer than PPO's 0.01 init, so that μ leaves the polytope.
     nn.init.normal_(policy.actor[-1].weight, std=1.0)
     policy.action_scale.fill_(scale)
@@ -173,7 +173,7 @@ def test_none_never_calls_the_lower_level():
     policy.act(obs, ctx, deterministic=True)
     assert policy.lower.calls == 0
     # And it needs no lower level at all.
-    plain = BilevelPolicy(OBS, ACT, lower=None, mode="none")
+    plain = BilevelPolicy(OBS, ACT, lower=None, gradient="none")
     assert plain.act(make_obs().float()).action.shape == (B, ACT)
 
 
@@ -214,21 +214,21 @@ def test_act_then_evaluate_give_the_same_log_prob(mode):
 # ============================================================================ (f) errors
 def test_unknown_mode_is_rejected():
     with pytest.raises(ValueError, match="unknown gradient mode") as err:
-        BilevelPolicy(OBS, ACT, Projection(), mode="reinforce")
+        BilevelPolicy(OBS, ACT, Projection(), gradient="reinforce")
     for mode in ("none", "detached", "straight_through", "implicit"):
         assert mode in str(err.value)
 
 
 def test_implicit_needs_an_implicit_layer():
     with pytest.raises(ValueError, match="implicit"):
-        BilevelPolicy(OBS, ACT, Projection(), mode="implicit",
+        BilevelPolicy(OBS, ACT, Projection(), gradient="implicit",
                       layer=QPLayer("native", "detached"))
     # Other QP modes accept a detached layer.
     for mode in ("detached", "straight_through"):
-        BilevelPolicy(OBS, ACT, Projection(), mode=mode, layer=QPLayer("native", "detached"))
+        BilevelPolicy(OBS, ACT, Projection(), gradient=mode, layer=QPLayer("native", "detached"))
 
 
 def test_qp_modes_need_a_lower_level():
     for mode in ("detached", "straight_through", "implicit"):
         with pytest.raises(ValueError, match="lower"):
-            BilevelPolicy(OBS, ACT, lower=None, mode=mode)
+            BilevelPolicy(OBS, ACT, lower=None, gradient=mode)

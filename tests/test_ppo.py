@@ -122,7 +122,7 @@ def make_ppo(
     torch.manual_seed(seed)
     env = PointEnv(num_envs, seed=seed, device=env_device or device)
     policy = BilevelPolicy(
-        env.obs_dim, env.act_dim, lower=None if mode == "none" else point_lower, mode=mode,
+        env.obs_dim, env.act_dim, lower=None if mode == "none" else point_lower, gradient=mode,
         hidden=(32, 32),
     ).to(device)
     options = dict(num_steps=8, num_minibatches=4, update_epochs=4, learning_rate=3e-3,
@@ -191,7 +191,7 @@ class ScriptedEnv:
 
 def test_collect_bootstraps_truncated_episodes_from_final_obs():
     env = ScriptedEnv()
-    policy = BilevelPolicy(1, 1, mode="none", hidden=(4,))
+    policy = BilevelPolicy(1, 1, gradient="none", hidden=(4,))
     policy.critic = nn.Linear(1, 1)
     with torch.no_grad():
         policy.critic.weight.fill_(2.0)
@@ -245,9 +245,9 @@ def test_config_rejects_bad_values(field: str, value: Any):
 def test_ppo_rejects_mismatched_env_and_minibatches():
     env = PointEnv(4)
     with pytest.raises(ValueError, match="num_minibatches"):
-        PPO(BilevelPolicy(4, 2, mode="none"), env, PPOConfig(num_steps=2, num_minibatches=9))
+        PPO(BilevelPolicy(4, 2, gradient="none"), env, PPOConfig(num_steps=2, num_minibatches=9))
     with pytest.raises(ValueError, match="obs_dim"):
-        PPO(BilevelPolicy(3, 2, mode="none"), env, PPOConfig(num_steps=2, num_minibatches=1))
+        PPO(BilevelPolicy(3, 2, gradient="none"), env, PPOConfig(num_steps=2, num_minibatches=1))
 
 
 # =========================================================================== resume

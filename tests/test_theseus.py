@@ -221,11 +221,11 @@ def test_bilevel_policy_runs_on_the_nls_layer():
     ctx = {"G": torch.cat([eye, -eye]).expand(16, 6, 3), "h": torch.full((16, 6), 0.5, dtype=F64)}
     obs = torch.randn(16, 4, generator=torch.Generator().manual_seed(0), dtype=F64)
     with pytest.raises(ValueError, match="implicit"):
-        BilevelPolicy(4, 3, lower, mode="implicit", layer=NLSLayer(gradient="detached"))
+        BilevelPolicy(4, 3, lower, gradient="implicit", layer=NLSLayer(gradient="detached"))
     for mode, grad in (("detached", "detached"), ("implicit", "unrolled"),
                        ("implicit", "implicit")):
         torch.manual_seed(0)
-        policy = BilevelPolicy(4, 3, lower, mode=mode, hidden=(8,), action_scale=3.0,
+        policy = BilevelPolicy(4, 3, lower, gradient=mode, hidden=(8,), action_scale=3.0,
                                layer=NLSLayer(gradient=grad, multiplier_updates=2)).double()
         torch.nn.init.normal_(policy.actor[-1].weight, std=1.0)
         step = policy.act(obs, ctx)

@@ -5,10 +5,10 @@ The upper network gives μ(s). A *lower level* — any callable ``lower(y, conte
 solves it. Any other *layer* callable as ``z, info = layer(problem)`` with a ``gradient``
 attribute works the same way, e.g. :class:`~bilevel.NLSLayer` with a builder returning a
 :class:`~bilevel.NLSProblem` (a nonlinear lower level). Where the Gaussian sits, and how
-∂/∂φ crosses the lower level, is the gradient mode (DESIGN §3):
+∂/∂φ crosses the lower level, is the gradient mode, the ``gradient`` argument (DESIGN §3):
 
 =====================  ======================  ===========  ==============================
-mode                   distribution            executed     ∂ log π / ∂φ through z*
+gradient               distribution            executed     ∂ log π / ∂φ through z*
 =====================  ======================  ===========  ==============================
 ``none``               N(μ, σ)                 a            (no lower level; plain RL)
 ``detached``           N(μ, σ) over *desired*  z*(a)        not at all (QP = environment)
@@ -40,8 +40,9 @@ from bilevel.info import QPInfo
 from bilevel.lower_level import LowerLevel
 from bilevel.qp.layer import QPLayer
 
-Mode = Literal["none", "detached", "straight_through", "implicit"]
-MODES = ("none", "detached", "straight_through", "implicit")
+PolicyGradient = Literal["none", "detached", "straight_through", "implicit"]
+#: the gradient modes of :class:`BilevelPolicy` (its ``gradient`` argument)
+GRADIENTS = ("none", "detached", "straight_through", "implicit")
 Context = Tensor | Mapping[str, Tensor] | None
 Builder = Callable[[Tensor, Any], Any]  # -> QP for a QPLayer, NLSProblem for an NLSLayer
 
@@ -90,8 +91,8 @@ class BilevelPolicy(nn.Module):
         obs_dim: observation size.
         act_dim: size of the command (the QP's variable).
         lower: builder ``lower(y, context) -> QP`` of the lower level (or of the problem
-            type ``layer`` solves); required unless ``mode == "none"``.
-        mode: gradient mode, see the module docstring.
+            type ``layer`` solves); required unless ``gradient == "none"``.
+        gradient: the gradient mode, see the module docstring.
         layer: the layer solving the lower level (default ``QPLayer("native",
             "implicit")``); any :class:`~bilevel.lower_level.LowerLevel`: a callable
             ``z, info = layer(problem)`` with a ``gradient`` attribute, ``"detached"``
@@ -109,7 +110,7 @@ class BilevelPolicy(nn.Module):
         obs_dim: int,
         act_dim: int,
         lower: Builder | None = None,
-        mode: Mode = "implicit",
+        gradient: PolicyGradient = "implicit",
         layer: LowerLevel | None = None,
         hidden: Sequence[int] = (64, 64),
         init_log_std: float = -0.5,
@@ -120,17 +121,17 @@ class BilevelPolicy(nn.Module):
         super().__init__()
         if isinstance(aux_dim, bool) or not isinstance(aux_dim, int) or aux_dim < 0:
             raise ValueError(f"aux_dim must be a non-negative integer, got {aux_dim!r}")
-        if mode not in MODES:
-            raise ValueError(f"unknown gradient mode {mode!r}; choose one of {MODES}")
-        if mode != "none" and lower is None:
-            raise ValueError(f"mode {mode!r} needs a lower level (lower=...)")
+        if gradient not in GRADIENTS:
+            raise ValueError(f"unknown gradient mode {gradient!r}; choose one of {GRADIENTS}")
+        if gradient != "none" and lower is None:
+            raise ValueError(f"gradient {gradient!r} needs a lower level (lower=...)")
         layer = layer if layer is not None else QPLayer("native", "implicit")
-        if mode == "implicit" and getattr(layer, "gradient", "detached") == "detached":
+        if gradient == "implicit" and getattr(layer, "gradient", "detached") == "detached":
             raise ValueError(
-                "mode 'implicit' needs a layer that differentiates: QPLayer with "
+                "gradient 'implicit' needs a layer that differentiates: QPLayer with "
                 "gradient='implicit' (or NLSLayer with 'implicit' / 'unrolled' / 'truncated')"
             )
-        self.mode = mode
+        self.gradient = gradient
         self.lower = lower
         self.layer = layer
         self.obs_dim, self.act_dim, self.aux_dim = obs_dim, act_dim, aux_dim
@@ -151,7 +152,7 @@ class BilevelPolicy(nn.Module):
     def project(self, y: Tensor, context: Context) -> tuple[Tensor, QPInfo]:
         """z*(y) through the lower level (with the layer's gradient); the action part of z
         when the lower level has auxiliary variables."""
-        assert self.lower is not None  # required unless mode == "none" (never projects)
+        assert self.lower is not None  # required unless gradient == "none" (never projects)
         z, info = self.layer(self.lower(y, context))
         size = self.act_dim + self.aux_dim
         if z.shape[-1] != size:
@@ -164,11 +165,11 @@ class BilevelPolicy(nn.Module):
         return z, info
 
     def mean(self, obs: Tensor, context: Context) -> tuple[Tensor, Tensor, QPInfo | None]:
-        """Mean of the Gaussian per the mode, the raw μ, and the mean projection's info."""
+        """Mean of the Gaussian per the gradient mode, the raw μ, and the mean projection's info."""
         mu = self.upper(obs)
-        if self.mode in ("none", "detached"):
+        if self.gradient in ("none", "detached"):
             return mu, mu, None
-        if self.mode == "straight_through":
+        if self.gradient == "straight_through":
             with torch.no_grad():
                 z, info = self.project(mu.detach(), context)
             return mu + (z - mu).detach(), mu, info
@@ -187,9 +188,9 @@ class BilevelPolicy(nn.Module):
         sample = mean if deterministic else dist.sample()
         info = None
         seconds = 0.0
-        if self.mode == "none":
+        if self.gradient == "none":
             action = sample
-        elif deterministic and self.mode != "detached":
+        elif deterministic and self.gradient != "detached":
             action, info = mean, mean_info
         else:
             start = time.perf_counter()
@@ -217,8 +218,8 @@ class BilevelPolicy(nn.Module):
         mean, mu, _ = self.mean(obs, context)
         dist = self.distribution(mean)
         residual = torch.zeros_like(mu[..., 0])
-        if projection_residual and self.mode != "none":
-            if self.mode == "implicit":
+        if projection_residual and self.gradient != "none":
+            if self.gradient == "implicit":
                 z = mean
             else:
                 with torch.no_grad():

@@ -261,10 +261,10 @@ class PPO:
         b_logp, b_values = flat(rollout.log_probs), flat(rollout.values)
         b_adv, b_returns = flat(rollout.advantages), flat(rollout.returns)
         batch = b_obs.shape[0]
-        use_residual = cfg.projection_coef > 0 and policy.mode != "none"
+        use_residual = cfg.projection_coef > 0 and policy.gradient != "none"
         # Modes none / detached never read the context unless the residual penalty
         # projects μ: gathering it per minibatch would only copy memory.
-        reads_context = use_residual or policy.mode not in ("none", "detached")
+        reads_context = use_residual or policy.gradient not in ("none", "detached")
         b_ctx = map_context(rollout.contexts, flat) if reads_context else None
 
         sums: dict[str, float] = {}

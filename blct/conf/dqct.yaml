@@ -13,6 +13,8 @@ defaults:
 
 mode: train          # train | eval
 checkpoint: null     # mode=eval: the checkpoint to evaluate
+eval_use_checkpoint_config: false  # mode=eval: evaluate the checkpoint with its own lower
+                     # level and network even where the command line asks for others
 resume: null         # a run folder (or its checkpoints/last.pt) to continue training:
                      # the run's stored config is used; only train.total_steps, threads,
                      # device and eval.* may differ, anything else needs resume_force=true

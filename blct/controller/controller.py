@@ -95,7 +95,7 @@ from blct.controller.kernels import (
 from blct.controller.maps import MapArrays, layout_from_walls, map_arrays, ray_directions
 from blct.controller.onnx_export import export_onnx, onnx_session
 from blct.lower import robust as robust_lower
-from blct.lower.modes import lower_context, policy_mode
+from blct.lower.modes import lower_context, policy_gradient
 from blct.lower.qp import check_reach, objective_matrix
 from blct.sim import observation as obs_layout
 
@@ -210,7 +210,7 @@ class Controller:
         if not train.get("norm_obs", True):
             obs_rms = None
         params = sim_params(cfg) if world is None else world_params(sim_params(cfg), world)
-        ctl = cls(params, actor, obs_rms, clip, policy_mode(cfg["lower"]), backend, fallback,
+        ctl = cls(params, actor, obs_rms, clip, policy_gradient(cfg["lower"]), backend, fallback,
                   cfg)
         if map is not None:
             ctl.set_map(map)

@@ -15,7 +15,7 @@ from blct.config import SimParams
 from blct.controller.actor import Actor, actor_from_state
 from blct.controller.controller import Controller, _check_lower_supported
 from blct.controller.errors import ControllerError
-from blct.lower.modes import lower_context, policy_mode
+from blct.lower.modes import lower_context, policy_gradient
 
 
 class EvaluateController:
@@ -91,7 +91,7 @@ def onboard_evaluation(ppo: Any, params: SimParams, lower: Any, fallback: str = 
         return None
     rms = ppo.obs_rms.state_dict() if ppo.obs_rms is not None else None
     actor = actor_from_state(ppo.policy.state_dict())
-    return OnboardEvaluation(actor, rms, float(ppo.config.clip_obs), policy_mode(lower),
+    return OnboardEvaluation(actor, rms, float(ppo.config.clip_obs), policy_gradient(lower),
                              params, fallback)
 
 

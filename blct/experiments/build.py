@@ -27,7 +27,7 @@ from blct.experiments.run_config import (
     RunConfig,
     overridden_keys,
 )
-from blct.lower.modes import lower_context, policy_mode
+from blct.lower.modes import lower_context, policy_gradient
 from blct.lower.qp import DQCTLowerLevel
 from blct.sim.simulator import DQCTSim
 
@@ -57,7 +57,7 @@ def build_lower(lower: LowerConfig | Mapping[str, Any], params: SimParams,
     """
     if isinstance(lower, Mapping):  # a saved checkpoint's (or a bench's) plain dict
         lower = cast(LowerConfig, LOWER_CONFIGS[lower["name"]](**lower))
-    mode = policy_mode(lower)
+    mode = policy_gradient(lower)
     if isinstance(lower, NLSLowerConfig):
         from blct.lower.nls import DQCTNLSLowerLevel
 
@@ -71,10 +71,10 @@ def build_lower(lower: LowerConfig | Mapping[str, Any], params: SimParams,
 
 
 def build_policy(cfg: RunConfig, sim: DQCTSim) -> BilevelPolicy:
-    mode = policy_mode(cfg.lower)
+    mode = policy_gradient(cfg.lower)
     builder, layer = build_lower(cfg.lower, sim.params, sim.device)
     policy = BilevelPolicy(
-        sim.obs_dim, sim.act_dim, builder, mode=mode,
+        sim.obs_dim, sim.act_dim, builder, gradient=mode,
         layer=layer,
         hidden=cfg.train.hidden, init_log_std=cfg.train.init_log_std,
         action_scale=sim.action_scale.cpu(),
@@ -123,7 +123,7 @@ def _match_value(cfg: RunConfig, key: str) -> Any:
     if key == "lower.name":
         return cfg.lower.name
     if key == "lower.gradient":
-        return policy_mode(cfg.lower)
+        return policy_gradient(cfg.lower)
     return list(cfg.train.hidden)
 
 

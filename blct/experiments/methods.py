@@ -38,7 +38,7 @@ from blct.experiments.build import evaluation_ppo
 from blct.experiments.evaluate import evaluate, policy_controller
 from blct.experiments.paper import LABELS
 from blct.experiments.run_config import RunConfig
-from blct.lower.modes import policy_mode
+from blct.lower.modes import policy_gradient
 from blct.worlds import Controller, EvalResult
 
 METHODS = ("astar", "rrtstar", "rl", "blct")
@@ -115,7 +115,7 @@ def run_planner(method: str, scenario: str, instances: Sequence[scenarios.Layout
 def _policy(method: str, scenario: str, checkpoint: str | Path):
     blob = load_checkpoint(checkpoint)
     saved = blob["config"]
-    mode = policy_mode(saved["lower"])
+    mode = policy_gradient(saved["lower"])
     if (mode == "none") != (method == "rl"):
         raise ValueError(f"{checkpoint} has lower mode {mode!r}, not a {LABELS[method]} policy")
     if saved["scenario"]["name"] != scenario:

@@ -22,6 +22,7 @@ import torch
 from bilevel.rl.config import PPOConfig
 from blct import scenarios
 from blct.config import SimParams
+from blct.lower.modes import LOWER_GRADIENTS
 
 
 class ConfigError(ValueError):
@@ -54,8 +55,6 @@ RESUME_MAY_CHANGE = ("resume", "resume_force", "mode", "checkpoint", "threads", 
 
 
 # ---------------------------------------------------------------------- lower group
-#: policy modes of a lower level (``lower.gradient``), as blct.experiments.train builds them
-LOWER_GRADIENTS = ("detached", "straight_through", "implicit")
 
 
 @dataclass(frozen=True)

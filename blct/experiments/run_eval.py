@@ -17,7 +17,7 @@ from blct import scenarios
 from blct.experiments.build import make_eval_sim
 from blct.experiments.evaluate import evaluate, policy_controller
 from blct.experiments.run_config import RunConfig
-from blct.lower.modes import lower_context, policy_mode
+from blct.lower.modes import lower_context, policy_gradient
 from blct.worlds import EvalResult
 
 __all__ = ["EVAL_TIMING_KEYS", "json_safe", "write_json", "run_evaluation",
@@ -79,7 +79,7 @@ def run_evaluation(ppo: PPO, cfg: RunConfig, run_dir: Path) -> dict[str, Any]:
                                   instances=layouts, device=cfg.device,
                                   context=context)
     everything = result.summary()
-    summary: dict[str, Any] = {"scenario": name, "lower": policy_mode(cfg.lower),
+    summary: dict[str, Any] = {"scenario": name, "lower": policy_gradient(cfg.lower),
                "controller": "onboard" if onboard is not None else "policy",
                # mode=eval: whether the checkpoint's own lower level and network were used
                # over what the command line asked (issue 28: never silently)
