@@ -14,6 +14,7 @@ import torch
 
 from bilevel.rl.ppo import PPO
 from blct import scenarios
+from blct.config import SimParams
 from blct.experiments.build import make_eval_sim
 from blct.experiments.evaluate import evaluate, policy_controller
 from blct.experiments.run_config import RunConfig
@@ -21,7 +22,7 @@ from blct.lower.modes import lower_context, policy_gradient
 from blct.worlds import EvalResult
 
 __all__ = ["EVAL_TIMING_KEYS", "json_safe", "write_json", "run_evaluation",
-           "write_test_gif"]
+           "world_of", "write_test_gif"]
 
 
 #: Keys of :meth:`EvalResult.summary` that time the machine (``timing.json``, not
@@ -59,7 +60,8 @@ def run_evaluation(ppo: PPO, cfg: RunConfig, run_dir: Path) -> dict[str, Any]:
     """Evaluate on the scenario's test set; write ``eval.json`` and ``timing.json``.
 
     The top-level figures are the run's own world (its ``sim`` config) on the standard
-    split; ``eval.json["robustness"][split][world]`` repeats the evaluation under every
+    split, named by its ``world`` and ``split`` keys (:func:`world_of`);
+    ``eval.json["robustness"][split][world]`` repeats the evaluation under every
     locomotion preset of ``eval.worlds`` on every split of ``eval.splits``, over
     ``eval.noise_seeds`` seeds (:func:`blct.experiments.robustness.robustness_report`). Returns the
     summary (outcomes and timing together, as printed by the command)."""
@@ -81,6 +83,7 @@ def run_evaluation(ppo: PPO, cfg: RunConfig, run_dir: Path) -> dict[str, Any]:
     everything = result.summary()
     summary: dict[str, Any] = {"scenario": name, "lower": policy_gradient(cfg.lower),
                "controller": "onboard" if onboard is not None else "policy",
+               "world": world_of(cfg.sim), "split": "standard",
                # mode=eval: whether the checkpoint's own lower level and network were used
                # over what the command line asked (issue 28: never silently)
                **({"eval_use_checkpoint_config": cfg.eval_use_checkpoint_config}
@@ -110,6 +113,19 @@ def run_evaluation(ppo: PPO, cfg: RunConfig, run_dir: Path) -> dict[str, Any]:
         write_test_gif(ppo, cfg, run_dir / "episode.gif", context, onboard)
     torch.set_num_threads(cfg.threads)
     return {**summary, **{k: everything[k] for k in EVAL_TIMING_KEYS}}
+
+
+def world_of(params: SimParams) -> str:
+    """The name of the world ``params`` simulates: its locomotion preset
+    (:data:`blct.model.locomotion.PRESETS`), or ``custom`` when it is none of them or the
+    plain tracking model (``sim.tracking_*``) is on."""
+    from blct.model.locomotion import PRESETS
+
+    if not params.tracking:
+        for name, preset in PRESETS.items():
+            if params.locomotion == preset:
+                return name
+    return "custom"
 
 
 def write_test_gif(ppo: PPO, cfg: RunConfig, path: Path, context: str | None = None,

@@ -22,6 +22,7 @@ the final evaluation is :mod:`~blct.experiments.run_eval`.
 from __future__ import annotations
 
 import csv
+import logging
 import math
 import time
 from pathlib import Path
@@ -43,6 +44,8 @@ from blct.experiments.run_config import RunConfig
 from blct.lower.modes import lower_context
 
 __all__ = ["TIMING_KEYS", "train", "read_metrics", "write_metrics", "plot_learning_curve"]
+
+log = logging.getLogger(__name__)
 
 #: Per-iteration statistics that measure the machine, not the learning: kept out of
 #: ``metrics.csv`` (so it is reproducible byte for byte) and written to ``timing.csv``.
@@ -69,6 +72,7 @@ def train(cfg: RunConfig, run_dir: Path) -> PPO:
         restore(ppo, blob, cfg)
         best = tuple(blob.get("best_key", best))
         wall_before = float(blob.get("wall_time_s", 0.0))
+        log.info("resuming from checkpoints/last.pt at step %d", ppo.global_step)
     total = cfg.train.total_steps
     ppo.total_steps = total
     validation = validation_set(cfg)
@@ -110,6 +114,10 @@ def train(cfg: RunConfig, run_dir: Path) -> PPO:
             if key > best:
                 best = key
                 checkpoint("best.pt")
+            log.info("iteration %d, %d steps: training success %s, validation %.2f "
+                     "(best %.2f), %.0f steps/s", ppo.iteration, ppo.global_step,
+                     "n/a" if math.isnan(smoothed) else f"{smoothed:.2f}",
+                     val["success_rate"], best[0], stats.get("fps", math.nan))
         row = {k: v for k, v in stats.items() if isinstance(v, int | float)}
         history.append({k: v for k, v in row.items() if k not in TIMING_KEYS})
         timing.append({"iteration": row["iteration"], "steps": row["steps"],
