@@ -6,6 +6,12 @@ named and the valid choices listed, instead of training a random policy or faili
 inside torch. :func:`resume_config` decides what a resumed run uses: the run's own stored
 configuration, changed only where the user explicitly asks for a change that is safe to
 make mid-run (budget, threads, evaluation) or insists (``resume_force=true``).
+:class:`RunConfig` is the typed form every job function takes, built once by
+:meth:`RunConfig.from_dict` after :func:`validate`.
+
+Why one module of about 450 lines: the schema (the ``lower`` group's dataclasses, the
+valid keys), its validation and the typed config built from it are one definition of
+what a run config is; split, each part would import the others' constants.
 """
 
 from __future__ import annotations
