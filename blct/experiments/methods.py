@@ -33,11 +33,12 @@ from blct.baselines import (
 )
 from blct.baselines.paths import PlanResult
 from blct.checkpoint import load_checkpoint
-from blct.config import SimParams, sim_params, world_params
+from blct.config import SimParams, world_params
 from blct.experiments.build import evaluation_ppo
 from blct.experiments.evaluate import evaluate, policy_controller
 from blct.experiments.paper import LABELS
-from blct.lower.modes import policy_mode
+from blct.experiments.run_config import RunConfig
+from blct.lower.modes import policy_gradient
 from blct.worlds import Controller, EvalResult
 
 METHODS = ("astar", "rrtstar", "rl", "blct")
@@ -114,14 +115,14 @@ def run_planner(method: str, scenario: str, instances: Sequence[scenarios.Layout
 def _policy(method: str, scenario: str, checkpoint: str | Path):
     blob = load_checkpoint(checkpoint)
     saved = blob["config"]
-    mode = policy_mode(saved["lower"])
+    mode = policy_gradient(saved["lower"])
     if (mode == "none") != (method == "rl"):
         raise ValueError(f"{checkpoint} has lower mode {mode!r}, not a {LABELS[method]} policy")
     if saved["scenario"]["name"] != scenario:
         raise ValueError(f"{checkpoint} was trained on {saved['scenario']['name']!r}, "
                          f"not {scenario!r}")
-    cfg = {**saved, "device": "cpu"}
-    return evaluation_ppo(cfg, blob), sim_params(cfg), mode
+    cfg = RunConfig.from_dict({**saved, "device": "cpu"})
+    return evaluation_ppo(cfg, blob), cfg.sim, mode
 
 
 def run_policy(method: str, scenario: str, checkpoint: str | Path,
