@@ -4,6 +4,7 @@ ideal world and go1 — one team at a time and batched; the stop fallback; the i
 
 from __future__ import annotations
 
+import re
 from pathlib import Path
 
 import numpy as np
@@ -257,6 +258,52 @@ def test_bad_inputs_are_named(ckpts, tmp_path):
         Controller.load(ckpts["ideal"], backend="tensorflow")
     with pytest.raises(ControllerError, match="no checkpoints"):
         Controller.load(tmp_path)
+
+
+@pytest.fixture(scope="module")
+def two_maps(ckpts) -> Controller:
+    ctl = Controller.load(ckpts["ideal"])
+    ctl.set_maps(scenarios.test_set("left")[:2])
+    return ctl
+
+
+@pytest.mark.parametrize("what", ["state", "velocity", "last_cmd"])
+def test_states_outside_the_simulators_range_are_refused(two_maps, what):
+    """Issue 28 row 9: a finite state beyond the simulator's ±STATE_LIMIT (1e6; float32
+    overflows at 3.4e38) gave a certified non-zero command, or a ZeroDivisionError. It is
+    refused like a NaN, naming the input, the team and the bound, for one team and in a
+    batch (whose other teams are valid)."""
+    from blct.sim.base import STATE_LIMIT
+
+    ctl, bound = two_maps, re.escape(f"±{STATE_LIMIT:g}")
+    start = scenarios.test_set("left")[0].start
+    for value in (1.0e7, -3.0e38, 3.4e38, 1.7e308):
+        args = {"state": np.tile(start, (3, 1)), "velocity": np.zeros((3, 2, 3)),
+                "last_cmd": np.zeros((3, 5))}
+        args[what][1].flat[0] = value
+        with pytest.raises(ValueError, match=rf"{what}\[1\].*beyond {bound}"):
+            ctl.batch(args["state"], args["velocity"], args["last_cmd"])
+        one = {k: v[1] for k, v in args.items()}
+        with pytest.raises(ValueError, match=rf"{what}\[0\].*beyond {bound}"):
+            ctl(one["state"], one["velocity"], one["last_cmd"])
+    args[what][1].flat[0] = STATE_LIMIT  # the bound itself is a valid state
+    ctl.batch(args["state"], args["velocity"], args["last_cmd"])
+
+
+def test_map_indices_must_be_integers_in_range(two_maps):
+    """Issue 28 row 10: ``index=[0, 0.7]`` was cast to int, map 0, silently. A map index
+    that is not an integer (float, bool, string) or not one of the maps is refused,
+    naming ``index``."""
+    ctl = two_maps
+    for index, match in (([0, 0.7], "integers"), ([0.0, 1.0], "integers"),
+                         ([True, False], "integers"), (["0", "1"], "integers"),
+                         ([0, 2], r"0\.\.1"), ([-1, 0], r"0\.\.1"), ([0], "2 rows"),
+                         ([[0, 1]], "2 rows")):
+        with pytest.raises(ValueError, match=rf"index.*{match}|{match}.*index"):
+            ctl.batch(np.zeros((2, 5)), index=index)
+    ok = ctl.batch(np.tile(scenarios.test_set("left")[1].start, (2, 1)),
+                   index=np.array([1, 0], np.int32))
+    assert ok.shape == (2, 5)
 
 
 def test_a_lower_level_option_it_does_not_implement_is_refused(monkeypatch):

@@ -288,10 +288,10 @@ class Controller:
         B = st.shape[0]
         vel = np.zeros((B, 2, 3)) if velocity is None else _rows(velocity, (2, 3), "velocity")
         last = np.zeros((B, 5)) if last_cmd is None else _rows(last_cmd, (5,), "last_cmd")
-        idx = (np.zeros(B, np.int64) if index is None
-               else np.ascontiguousarray(np.asarray(index).astype(np.int64)))
+        idx = np.zeros(B, np.int64) if index is None else _map_indices(index)
         if vel.shape[0] != B or last.shape[0] != B or idx.shape != (B,):
-            raise ValueError(f"state, velocity, last_cmd and index need {B} rows")
+            raise ValueError(f"state, velocity, last_cmd and index need {B} rows, got "
+                             f"{vel.shape[0]}, {last.shape[0]} and index of shape {idx.shape}")
         return self._decide(st, last, vel, idx)
 
     def _decide(self, st: np.ndarray, last: np.ndarray, vel: np.ndarray, idx: np.ndarray
@@ -303,7 +303,9 @@ class Controller:
         B = st.shape[0]
         if B > 1 or idx[0] != 0:
             if idx.min() < 0 or idx.max() >= len(mp):
-                raise ValueError(f"map indices must lie in 0..{len(mp) - 1}")
+                bad = idx[(idx < 0) | (idx >= len(mp))]
+                raise ValueError(f"map indices (index) must lie in 0..{len(mp) - 1} (the "
+                                 f"maps of set_maps), got {bad[:5].tolist()}")
         bufs = self._buffers.get(B)
         if bufs is None:
             bufs = (np.empty((B, self.obs_dim), np.float32), np.empty((B, mp.rows, 5), np.float32),
@@ -326,7 +328,7 @@ class Controller:
                 y[:] = self._actor_mean(obs)
                 project_batch(y, G, h, self.fp, self.ip, z, status)
         if not ok:
-            raise ValueError("state, velocity and last_cmd must be finite")
+            raise ValueError(_invalid_input(st, vel, last))
         out = z.copy()
         self.status = status.copy()
         if self.fallback == "solver" and self.uses_qp and status.any():
@@ -380,6 +382,34 @@ def _check_lower_supported(params: SimParams) -> None:
             f"sim.lower.{extra[0]}={getattr(params.lower, extra[0])!r} is not implemented by "
             f"blct.controller (it implements {', '.join(SUPPORTED_LOWER)}); evaluate this "
             "run with the PPO policy (blct.experiments.evaluate.policy_controller)")
+
+
+def _invalid_input(st: np.ndarray, vel: np.ndarray, last: np.ndarray) -> str:
+    """The error for inputs the kernels refused: the first team and input with an entry
+    that is NaN, inf or beyond the simulator's ±STATE_LIMIT. A state the simulator could
+    never be in has no certified command (float32 geometry is meaningless beyond it, and
+    overflows further out); like a NaN it is the caller's error, for the whole call."""
+    from blct.sim.base import STATE_LIMIT
+
+    for b in range(st.shape[0]):
+        for name, a in (("state", st), ("velocity", vel), ("last_cmd", last)):
+            row = a[b].ravel()
+            bad = ~(np.abs(row) <= STATE_LIMIT)
+            if bad.any():
+                return (f"{name}[{b}] = {row.tolist()} is NaN, inf or beyond ±{STATE_LIMIT:g} "
+                        "(the simulator's valid range): no command; inputs must be finite "
+                        "and within it")
+    return "state, velocity and last_cmd must be finite and within the simulator's range"
+
+
+def _map_indices(index: Any) -> np.ndarray:
+    """``index`` as int64 map numbers; a float (0.7 was cast to map 0), bool or string
+    index is refused by name."""
+    a = np.asarray(index)
+    if a.dtype.kind not in "iu":
+        raise ValueError(f"index must hold integers (map numbers of set_maps), got "
+                         f"{a.dtype} {a.ravel()[:5].tolist()}")
+    return np.ascontiguousarray(a.astype(np.int64))
 
 
 def _rows(x: Any, tail: tuple[int, ...], name: str) -> np.ndarray:

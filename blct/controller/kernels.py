@@ -23,6 +23,7 @@ from bilevel.qp import active_set
 from blct.lower.rows import FAR, H_CAP, N_VELOCITY_ROWS
 from blct.model.box_kernels import FAST
 from blct.model.kernel_cache import drop_stale_cache
+from blct.sim.base import STATE_LIMIT
 from blct.sim.world_kernels import _observe_context_range
 
 # Layout of the float parameter vector ``fp`` of the kernels (offsets).
@@ -124,6 +125,13 @@ def _robust_rows(st, u, G, h, fp, predict, margin_rhs):
         h[r] = hr
 
 
+@njit(cache=True)
+def _valid(x):
+    """``x`` finite and within ±STATE_LIMIT, the simulator's valid states (no fastmath: the
+    NaN test must stay)."""
+    return math.isfinite(x) and abs(x) <= STATE_LIMIT
+
+
 @njit(cache=True, fastmath=FAST)
 def _prepare(state, last_cmd, velocity, index, frames, corners, wall_mask, goal, fields,
              origins, resolution, rays, ray_box, fp, ip, norm, obs, G, h):
@@ -132,13 +140,13 @@ def _prepare(state, last_cmd, velocity, index, frames, corners, wall_mask, goal,
     (float32, as the simulator writes them)."""
     B = state.shape[0]
     rows = np.arange(B)
-    for b in range(B):  # finite inputs only (else nothing is computed: False)
+    for b in range(B):  # inputs within the simulator's ±STATE_LIMIT only (else False)
         ok = True
         for i in range(5):
-            ok = ok and math.isfinite(state[b, i]) and math.isfinite(last_cmd[b, i])
+            ok = ok and _valid(state[b, i]) and _valid(last_cmd[b, i])
         for k in range(2):
             for i in range(3):
-                ok = ok and math.isfinite(velocity[b, k, i])
+                ok = ok and _valid(velocity[b, k, i])
         if not ok:
             return False
     # the simulator's float32 state, command and lag state (inputs are rounded as it does)
@@ -273,7 +281,8 @@ def decide_batch(state, last_cmd, velocity, index, frames, corners, wall_mask, g
                  origins, resolution, rays, ray_box, fp, ip, norm, weights, biases, obs, G, h,
                  y, z, status):
     """One decision for every team in one compiled call: :func:`_prepare`, :func:`_mlp`,
-    :func:`_project`. False (nothing computed) if an input is not finite."""
+    :func:`_project`. False (nothing computed) if an input is not finite or beyond
+    ±STATE_LIMIT."""
     if not _prepare(state, last_cmd, velocity, index, frames, corners, wall_mask, goal,
                     fields, origins, resolution, rays, ray_box, fp, ip, norm, obs, G, h):
         return False
