@@ -49,7 +49,8 @@ def load_checkpoint(path: str | Path) -> dict[str, Any]:
 
 
 def check_checkpoint(blob: dict[str, Any], path: str | Path = "checkpoint") -> None:
-    """Raise :class:`CheckpointError` unless ``blob`` has what loading reads, all finite."""
+    """Raise :class:`CheckpointError` unless ``blob`` has what loading reads, every tensor
+    a resume loads finite and its variances ≥ 0 (the path of the first bad one named)."""
     cfg, ppo = blob.get("config"), blob.get("ppo")
     missing = [k for k in ("lower", "train") if not isinstance(cfg, dict) or k not in cfg]
     if not isinstance(ppo, dict):
@@ -59,13 +60,37 @@ def check_checkpoint(blob: dict[str, Any], path: str | Path = "checkpoint") -> N
     if missing or not isinstance(ppo, dict):
         raise CheckpointError(f"{path} lacks {missing}: written by another version of blct, "
                               "or not a training checkpoint")
-    for where, tree in (("policy", ppo["policy"]), ("obs_rms", ppo.get("obs_rms"))):
-        for name, t in (tree or {}).items():
-            if isinstance(t, torch.Tensor) and t.is_floating_point() and not bool(
-                torch.isfinite(t).all()
-            ):
-                raise CheckpointError(f"{path} has non-finite values in {where}.{name} "
-                                      "(a diverged run?); use an earlier checkpoint")
+    for where, t in _tensors(ppo):
+        if not t.is_floating_point():  # RNG states (bytes), instance indices, step counts
+            continue
+        if not bool(torch.isfinite(t).all()):
+            raise CheckpointError(f"{path} has non-finite values in {where} "
+                                  "(a diverged run?); use an earlier checkpoint")
+        if where.rsplit(".", 1)[-1] in _SECOND_MOMENTS and bool((t < 0).any()):
+            raise CheckpointError(f"{path} has negative values in {where} (a variance; "
+                                  "a corrupted file?); use an earlier checkpoint")
+
+
+#: Entries that are variances (their square root is taken): Adam's second moment, the
+#: running variances of the observation and return normalisers.
+_SECOND_MOMENTS = ("exp_avg_sq", "var")
+
+
+def _tensors(tree: Any, where: str = "") -> list[tuple[str, torch.Tensor]]:
+    """Every tensor of a checkpoint's ``ppo`` state with its dotted path (policy,
+    optimizer state, normalisers, RNG and environment state, next observation and
+    context): whatever a resume loads, so a value that would break it is refused here,
+    before the run folder is touched, and not in the first update."""
+    if isinstance(tree, torch.Tensor):
+        return [(where, tree)]
+    if isinstance(tree, dict):
+        items: Any = tree.items()
+    elif isinstance(tree, list | tuple):
+        items = enumerate(tree)
+    else:
+        return []
+    return [found for key, value in items
+            for found in _tensors(value, f"{where}.{key}" if where else str(key))]
 
 
 def restore(ppo: PPO, blob: dict[str, Any], cfg: dict[str, Any]) -> None:
