@@ -264,7 +264,8 @@ def team_tracking(count: int, run: str, gait_freq: float, scenario: str = "left"
             ctrl.reset()
             controller = TeamDecisions([ctrl])
         trace: list[dict] = []
-        world = WalkingTeams([team], np.asarray(lay.goal, dtype=float)[None], traces=[trace])
+        world = WalkingTeams([team], np.asarray(lay.goal, dtype=float)[None], layouts=[lay],
+                             traces=[trace])
         (res,), _ = walk(world, controller)
         outcomes.append(res.outcome)
         tilts.append(res.max_tilt)
