@@ -27,11 +27,19 @@ class QPInfo:
 
     ``active`` marks inequality rows treated as binding (strongly active rows, plus the
     rows an elastic solution holds exactly tight); ``duals`` are their multipliers λ ≥ 0.
+
+    The residuals are those of the returned z and multipliers, whatever the status
+    (native backend: :func:`bilevel.qp.certify.residuals`). ``primal_residual`` is the
+    largest distance of z from a constraint, in z's units: ``(g_j·z − h_j)₊ / ‖g_j‖₂``
+    over every row (for a RELAXED instance the rows it violates included) and
+    ``|a_k·z − b_k| / ‖a_k‖₂``, so a row's scale does not change it; for a ball, the
+    distance from the ball. ``dual_residual`` is ``‖Qz + q + Gᵀλ + Aᵀν‖∞`` (RELAXED: of
+    the elastic problem, whose violated rows carry λ = ρ).
     """
 
     status: Tensor  # (B,) int64, SOLVED / RELAXED / FAILED
     iterations: Tensor  # (B,) int64
-    primal_residual: Tensor  # (B,) max constraint violation of the returned z
+    primal_residual: Tensor  # (B,) largest distance of the returned z from a row (z's units)
     dual_residual: Tensor  # (B,) ‖Qz + q + Gᵀλ + Aᵀν‖∞
     active: Tensor  # (B, m) bool
     duals: Tensor  # (B, m) λ

@@ -9,7 +9,7 @@ import pytest
 import torch
 
 from acrl.tasks import make_task
-from bilevel import QP, SOLVED, QPLayer
+from bilevel import FAILED, QP, SOLVED, QPLayer
 from tests.qp_cases import random_qp
 
 torch.set_num_threads(1)
@@ -148,3 +148,37 @@ def test_facet_builder_rejects_nan_and_inf_naming_the_input(task_name):
                                                  r"inf.*index \(2, 1\)"):
                 task.lower(yy.clone().requires_grad_(grad), ww)
 
+
+
+# Non-finite data reaching the solver unnamed (issue 28, row 4): SOLVED with a NaN z, or
+# the row ignored (h = −inf solved as if absent). Each such instance is now FAILED with
+# z = 0 and zero gradients; the other instances of the batch are untouched.
+CORRUPTIONS = [("q", 0, float("nan")), ("h", 0, float("-inf")), ("h", 0, float("inf")),
+               ("h", 0, float("nan")), ("G", 0, float("inf")), ("G", 0, float("nan")),
+               ("Q", 0, float("nan")), ("Q", 0, float("inf"))]
+
+
+@pytest.mark.parametrize("options", [dict(), dict(method="interior_point"),
+                                     dict(kernel="torch")])
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+@pytest.mark.parametrize("field, at, value", CORRUPTIONS)
+def test_non_finite_data_without_value_checks_are_failed_with_z_zero(options, dtype, field,
+                                                                       at, value):
+    Q = torch.eye(2, dtype=dtype).repeat(3, 1, 1)
+    q = torch.tensor([-3.0, 0.5], dtype=dtype).repeat(3, 1)
+    G = torch.tensor([[1.0, 0], [-1, 0], [0, 1], [0, -1]], dtype=dtype).repeat(3, 1, 1)
+    h = torch.ones(3, 4, dtype=dtype)
+    fields = {"Q": Q, "q": q, "G": G, "h": h}
+    fields[field][1].view(-1)[at] = value
+    if field == "Q":
+        fields["Q"][1].view(-1)[3] = value  # (a symmetric corruption: Q[0,0] and Q[1,1])
+    leaves = {k: v.clone().requires_grad_(True) for k, v in fields.items()}
+    z, info = QPLayer(**options)(QP(**leaves, check_values=False))
+    assert info.status.tolist() == [SOLVED, FAILED, SOLVED], (field, value)
+    assert z[1].tolist() == [0.0, 0.0]
+    expected = torch.tensor([1.0, -0.5], dtype=dtype)
+    assert torch.allclose(z[[0, 2]], expected.expand(2, 2), atol=1e-6)
+    z.sum().backward()
+    for name, leaf in leaves.items():
+        assert leaf.grad is not None and bool(torch.isfinite(leaf.grad).all()), name
+        assert float(leaf.grad[1].abs().max()) == 0.0, name

@@ -300,3 +300,71 @@ def test_float32_output_stays_finite():
     G, h = torch.tensor([[1.0, 0.0]]), torch.tensor([1.0])
     z, info = QPLayer()(QP(Q, q, G, h))
     assert bool(torch.isfinite(z).all()) and int(info.status[0]) == FAILED
+
+
+# ============================================= 4. residuals of every status (issue 28)
+def _true_residuals(qp: QP, z, lam):
+    """What QPInfo documents: the largest Euclidean distance of z from a row's half-space,
+    (g_j·z − h_j)₊ / ‖g_j‖₂ over every row, and ‖Qz + q + Gᵀλ‖∞."""
+    e = qp.expanded()
+    gap = (e.G @ z.unsqueeze(-1)).squeeze(-1) - e.h
+    primal = (gap.clamp_min(0) / e.G.norm(dim=-1)).amax(-1)
+    dual = ((e.Q @ z.unsqueeze(-1)).squeeze(-1) + e.q
+            + (e.G.mT @ lam.unsqueeze(-1)).squeeze(-1)).abs().amax(-1)
+    return primal, dual
+
+
+@pytest.mark.parametrize("options", NATIVE)
+def test_relaxed_instance_reports_its_true_residuals(options):
+    """An infeasible QP (rows z₀ ≤ −1 and −z₀ ≤ −1) came back RELAXED with primal_residual
+    0.0 while z violated a row by 2: the rows the elastic solution carries as violated were
+    left out. Every row counts now, and the dual residual is that of the returned λ."""
+    Q = torch.eye(2, dtype=F64)
+    q = torch.tensor([-3.0, 0.5], dtype=F64)
+    G = torch.tensor([[1.0, 0], [-1, 0], [0, 1], [0, -1]], dtype=F64)
+    h = torch.tensor([-1.0, -1, 1, 1], dtype=F64)
+    qp = QP(Q, q, G, h)
+    z, info = QPLayer(**options)(qp)
+    assert info.status.tolist() == [RELAXED]
+    assert torch.allclose(z, torch.tensor([[1.0, -0.5]], dtype=F64), atol=1e-9)
+    primal, dual = _true_residuals(qp, z, info.duals)
+    assert abs(float(info.primal_residual[0]) - 2.0) <= 1e-9
+    assert abs(float(info.primal_residual[0]) - float(primal[0])) <= 1e-12
+    assert abs(float(info.dual_residual[0]) - float(dual[0])) <= 1e-9 * (1 + float(dual[0]))
+
+
+@pytest.mark.parametrize("options", NATIVE)
+def test_a_row_scaled_by_1e100_is_solved_and_its_residual_is_in_units_of_z(options):
+    """Row scaled by 1e100 (z₀ ≤ 1e-100 written as 1e100·z₀ ≤ 1): SOLVED with z₀ ≈ 1.8e-22,
+    1.8e78 outside the row in its own units, and primal_residual 1.8e78. The returned point
+    is now feasible in the row's own units, and the residual is a distance in z's units
+    (a row's scale does not change it)."""
+    G = torch.tensor([[1e100, 0], [-1e100, 0], [0, 1], [0, -1]], dtype=F64)
+    h = torch.ones(4, dtype=F64)
+    qp = QP(torch.eye(2, dtype=F64), torch.tensor([-3.0, 0.5], dtype=F64), G, h)
+    z, info = QPLayer(**options)(qp)
+    assert info.status.tolist() == [SOLVED]
+    gap = G @ z[0] - h
+    assert float(gap.max()) <= 1e-12, gap  # in the row's units
+    assert abs(float(z[0, 0])) <= 1e-100 * (1 + 1e-12) and abs(float(z[0, 1]) + 0.5) <= 1e-12
+    assert float(info.primal_residual[0]) <= 1e-112
+    primal, _ = _true_residuals(qp, z, info.duals)
+    assert float(info.primal_residual[0]) == pytest.approx(float(primal[0]), abs=1e-120)
+
+
+def test_float16_and_bfloat16_are_solved_in_float64_and_the_message_says_so():
+    """float16 / bfloat16 data were accepted (and solved correctly) while the error for an
+    integer field said only float32 and float64 are: the message now lists what is taken."""
+    qp = random_qp(6, 3, 8, seed=5)
+    z64, info64 = QPLayer()(qp)
+    for dtype in (torch.float16, torch.bfloat16):
+        cast = QP(*(x.to(dtype) for x in (qp.Q, qp.q, qp.G, qp.h)))
+        z, info = QPLayer()(cast)
+        assert z.dtype == dtype and info.duals.dtype == dtype
+        wide, _ = QPLayer()(QP(*(x.to(dtype).double() for x in (qp.Q, qp.q, qp.G, qp.h))))
+        solved = info.status == SOLVED
+        assert bool(solved.any())
+        assert torch.equal(z[solved], wide.to(dtype)[solved])  # the float64 answer, rounded
+    with pytest.raises(TypeError, match=r"QP\.q must be a floating-point tensor \(float64, "
+                                        r"float32, float16 or bfloat16\), got torch\.int64"):
+        QP(qp.Q, qp.q.long(), qp.G, qp.h)

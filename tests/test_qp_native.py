@@ -213,8 +213,9 @@ def test_active_set_certifies_feasible_instances_and_hands_off_the_rest():
     assert torch.equal(sol.info.status, ipm.info.status)
     assert float((sol.z[:7] - ipm.z[:7]).abs().max()) == 0.0
     assert float((sol.z - ipm.z).abs().max()) <= 1e-8
-    # The reported residuals are those of the returned points.
+    # The reported residuals are those of the returned points (distances from the rows).
     slack = (qp.G @ sol.z.unsqueeze(-1)).squeeze(-1) - qp.h
-    assert torch.allclose(sol.info.primal_residual[7:], slack[7:].clamp_min(0).amax(-1),
-                          atol=1e-14, rtol=0)
+    distance = (slack.clamp_min(0) / qp.G.norm(dim=-1)).amax(-1)
+    assert torch.allclose(sol.info.primal_residual, distance, atol=1e-14, rtol=1e-12)
+    assert bool((sol.info.primal_residual[:7] > 0.1).all())  # the relaxed ones
     assert float(sol.info.dual_residual[7:].max()) <= 1e-12

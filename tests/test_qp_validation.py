@@ -121,7 +121,7 @@ def test_mixed_dtypes_raise_type_error(name):
 def test_integer_dtype_is_named(name):
     f = fields()
     f[name] = f[name].round().long()
-    with pytest.raises(TypeError, match=rf"QP\.{name} must be float32 or float64"):
+    with pytest.raises(TypeError, match=rf"QP\.{name} must be a floating-point tensor"):
         QP(**f)
 
 

@@ -146,6 +146,23 @@ def _abs_dot(g, z, n):
 
 
 @njit(cache=True, fastmath=FAST, error_model="numpy")
+def _row_norm(g, n):
+    """‖g‖₂ without overflow (a row beyond 1e154 squares to inf): scaled by its largest
+    |entry| first; 0 for a zero row. For the reported residual only (the pivoting rule
+    keeps its plain norms)."""
+    big = 0.0
+    for i in range(n):
+        big = max(big, abs(g[i]))
+    if not big > 0.0:
+        return big
+    acc = 0.0
+    for i in range(n):
+        x = g[i] / big
+        acc += x * x
+    return big * math.sqrt(acc)
+
+
+@njit(cache=True, fastmath=FAST, error_model="numpy")
 def _zscale(qmax, Qmax, zmax, G, h, m, n):
     """The scale of z the certificate uses below zero: max(‖z‖∞, min(‖q‖∞ / ‖Q‖max,
     max_j |h_j| / ‖g_j‖∞)) over what is positive — what the data say z's size is (the
@@ -380,13 +397,17 @@ def _solve_range(lo, hi, Q, q, G, h, feas_tol, cert_tol, max_steps, z_out, lam_o
                     if lam[j] < -feas_tol * scale:
                         status = INFEASIBLE
                     lam[j] = max(lam[j], 0.0)
-        # Residuals of what is returned, max(Gz − h)₊ and ‖Qz + q + Gᵀλ‖∞, and the
-        # certificate CERTIFIED requires: the scale-free KKT test of
+        # Residuals of what is returned, max_j (g_j·z − h_j)₊ / ‖g_j‖₂ (the distance of z
+        # from row j's half-space, see bilevel.qp.certify.residuals) and ‖Qz + q + Gᵀλ‖∞,
+        # and the certificate CERTIFIED requires: the scale-free KKT test of
         # bilevel.qp.native.certify to cert_tol, with z's scale from _zscale. (The tests
         # above have absolute floors, 1 + |h_j| and 1 + ‖q‖∞, cheap and right at unit
         # scale; far from it this certificate decides, and what fails it goes to the
         # equilibrated interior point.) Lower bounds of the tolerances settle nearly
-        # every instance in the passes that compute the residuals anyway.
+        # every instance in the passes that compute the residuals anyway. A non-finite
+        # residual term (NaN or inf data, which QP(..., check_values=False) lets through:
+        # max() would drop a NaN) is never certified; the interior-point path reports
+        # such an instance FAILED.
         res_p = 0.0
         res_d = 0.0
         if status == CERTIFIED:
@@ -405,8 +426,10 @@ def _solve_range(lo, hi, Q, q, G, h, feas_tol, cert_tol, max_steps, z_out, lam_o
                     acc += Qb[i, e] * z[e]
                 for a in range(k):
                     acc += Gb[act[a], i] * lam[act[a]]
+                if not math.isfinite(acc):
+                    status = UNCERTIFIED
                 res_d = max(res_d, abs(acc))
-            if not res_d <= cert_tol * dscale:
+            if status == CERTIFIED and not res_d <= cert_tol * dscale:
                 zs = _zscale(qmax, Qmax, zmax, Gb, hb, m, n)
                 dscale = max(dscale, Qmax * zs)
                 for i in range(n):
@@ -426,7 +449,10 @@ def _solve_range(lo, hi, Q, q, G, h, feas_tol, cert_tol, max_steps, z_out, lam_o
                 acc = -hb[j]
                 for i in range(n):
                     acc += Gb[j, i] * z[i]
-                res_p = max(res_p, acc)
+                if not math.isfinite(acc):
+                    status = UNCERTIFIED
+                elif acc > 0.0:
+                    res_p = max(res_p, acc / _row_norm(Gb[j], n))  # a zero row: inf
                 worst = max(worst, acc - cert_tol * abs(hb[j]))
             for a in range(k):
                 ja = act[a]
@@ -434,7 +460,7 @@ def _solve_range(lo, hi, Q, q, G, h, feas_tol, cert_tol, max_steps, z_out, lam_o
                 for i in range(n):
                     acc -= Gb[ja, i] * z[i]
                 worst = max(worst, acc - cert_tol * abs(hb[ja]))
-            if worst > 0.0:
+            if worst > 0.0 and status == CERTIFIED:
                 if zs < 0.0:
                     zs = _zscale(qmax, Qmax, zmax, Gb, hb, m, n)
                 for j in range(m):

@@ -83,6 +83,46 @@ def _certify(qp: QP, z: Tensor, lam: Tensor, nu: Tensor | None, violated: Tensor
     return ok, None
 
 
+def _row_norm(x: Tensor) -> Tensor:
+    """‖x‖₂ over the last dim without overflow (rows beyond 1e154 square to inf): the
+    largest |entry| times the norm of the row divided by it."""
+    big = x.abs().amax(-1, keepdim=True)
+    safe = torch.where(big > 0, big, torch.ones_like(big))
+    return torch.linalg.vector_norm(x / safe, dim=-1) * big.squeeze(-1)
+
+
+def residuals(qp: QP, z: Tensor, lam: Tensor, nu: Tensor | None) -> tuple[Tensor, Tensor]:
+    """The residuals :class:`~bilevel.info.QPInfo` reports for a returned point, (B,) each,
+    whatever the instance's status.
+
+    ``primal``: the largest Euclidean distance of z from a constraint's set, in z's units:
+    ``max_j (g_j·z − h_j)₊ / ‖g_j‖₂`` over every inequality row (those an elastic solution
+    carries as violated included) and ``|a_k·z − b_k| / ‖a_k‖₂`` over the equality rows;
+    a zero row that is violated (0 ≤ h_j < 0) is infinitely far. Why per row norm: the
+    absolute violation of a row scaled by 1e100 is 1e100 times that of the same row at
+    unit scale although z is equally far from it (a residual of 1.8e78 was reported for
+    a point 1.8e-22 outside such a row). ``dual``: ``‖Qz + q + Gᵀλ + Aᵀν‖∞`` with the
+    returned multipliers (for a RELAXED instance the violated rows carry λ = ρ, so this
+    is the stationarity of the elastic problem). NaN or inf data give NaN or inf here;
+    nothing is clamped away.
+    """
+    Q, q, G, h, A, b = qp.Q, qp.q, qp.G, qp.h, qp.A, qp.b
+    primal = torch.zeros(z.shape[0], dtype=z.dtype, device=z.device)
+
+    def distance(gap: Tensor, rows: Tensor) -> Tensor:
+        d = gap / _row_norm(rows)  # NaN stays NaN, a zero row: ±inf
+        return torch.where(gap <= 0, torch.zeros_like(d), d).amax(-1)
+
+    if G.shape[1]:
+        primal = torch.maximum(primal, distance(_mv(G, z) - h, G))
+    r = _mv(Q, z) + q + _mtv(G, lam)
+    if A is not None:
+        assert b is not None and nu is not None  # equality rows have b and multipliers
+        primal = torch.maximum(primal, distance((_mv(A, z) - b).abs(), A))
+        r = r + _mtv(A, nu)
+    return primal, r.abs().amax(-1)
+
+
 def _repair_duals(qp: QP, sol: NativeSolution, idx: Tensor) -> bool:
     """Non-negative least-squares multipliers for solved points whose multipliers fail
     :func:`certify`; updates ``sol`` in place where that makes them pass (in these, the

@@ -76,11 +76,33 @@ def scaling_batch(Q, q, G, h, c_out, s_out, sigma_out):
 
 
 @njit(cache=True, fastmath=FAST, error_model="numpy")
+def _max_nan(a, b):
+    """max(a, b) that keeps a NaN from either side (the builtin drops a NaN ``b``)."""
+    if a != a or b != b:
+        return math.nan
+    return max(a, b)
+
+
+@njit(cache=True, fastmath=FAST, error_model="numpy")
+def _row_norm(g, gmax, n):
+    """‖g‖₂ of a row whose largest |entry| is gmax, without overflow (as
+    bilevel.qp.certify._row_norm); 0 for a zero row."""
+    if not gmax > 0.0:
+        return gmax
+    acc = 0.0
+    for i in range(n):
+        x = g[i] / gmax
+        acc += x * x
+    return gmax * math.sqrt(acc)
+
+
+@njit(cache=True, fastmath=FAST, error_model="numpy")
 def certify_batch(Q, q, G, h, z, lam, violated, tol, zs, ok_out, res_out):
     """:func:`bilevel.qp.native.certify` for problems without equality rows, compiled (the
     torch version's passes over G cost more than the rest of the interior-point path's
-    bookkeeping), plus the residuals QPInfo reports: ``res_out[b] = (max over the rows
-    not carried as violated of (Gz − h)₊, ‖Qz + q + Gᵀλ‖∞)``. Q may be shared (1, n, n).
+    bookkeeping), plus the residuals QPInfo reports (:func:`bilevel.qp.certify.residuals`):
+    ``res_out[b] = (max_j (g_j·z − h_j)₊ / ‖g_j‖₂ over every row, ‖Qz + q + Gᵀλ‖∞)``,
+    NaN where a term is NaN. Q may be shared (1, n, n).
     """
     B = G.shape[0]
     m = G.shape[1]
@@ -112,7 +134,7 @@ def certify_batch(Q, q, G, h, z, lam, violated, tol, zs, ok_out, res_out):
             dscale = max(dscale, dual)
         res_d = 0.0
         for i in range(n):
-            res_d = max(res_d, abs(r[i]))
+            res_d = _max_nan(res_d, abs(r[i]))
         if not res_d <= tol * dscale:
             ok = False
         res_p = 0.0
@@ -124,9 +146,10 @@ def certify_batch(Q, q, G, h, z, lam, violated, tol, zs, ok_out, res_out):
                 gap += Gb[j, i] * zb[i]
                 absdot += abs(Gb[j, i] * zb[i])
                 gmax = max(gmax, abs(Gb[j, i]))
+            if not gap <= 0.0:  # violated (a zero row: inf), or NaN
+                res_p = _max_nan(res_p, gap / _row_norm(Gb[j], gmax, n))
             if violated[b, j]:
                 continue
-            res_p = max(res_p, gap)
             row = tol * (absdot + abs(hb[j]) + gmax * zs[b])
             if not gap <= row:
                 ok = False

@@ -11,7 +11,15 @@ from torch import Tensor
 
 from bilevel.info import FAILED, RELAXED, SOLVED, QPInfo
 from bilevel.qp._ops import _mtv, _mv
-from bilevel.qp.certify import CERTIFY_TOL, _certify, _convex, _repair_duals, certify
+from bilevel.qp.certify import (
+    CERTIFY_TOL,
+    _certify,
+    _convex,
+    _repair_duals,
+    _row_norm,
+    certify,
+    residuals,
+)
 from bilevel.qp.elastic import _elastic, _elastic_kkt
 from bilevel.qp.interior_point import run_interior_point
 from bilevel.qp.polish import _polish
@@ -30,8 +38,14 @@ def _solve_interior_point(qp: QP, opt: NativeOptions) -> NativeSolution:
     ``ρ = elastic_penalty · (1 + ‖q‖∞)`` there, i.e. ``ρ c / (s_j σ)`` in the scaled
     problem. An instance is SOLVED only if its point passes :func:`certify` on the
     original data; otherwise it is FAILED (its point is returned but not to be trusted).
-    A non-convex instance (Q not positive semidefinite) is FAILED whatever the solver did.
+    A non-convex instance (Q not positive semidefinite) is FAILED whatever the solver did,
+    and so is an instance whose data hold a NaN or inf (:func:`_solve_finite`). A solved
+    point that violates a row by more than rounding in that row's own units is first moved
+    onto its tight rows (:func:`_refine_feasibility`).
     """
+    bad = _non_finite(qp)
+    if bad is not None:
+        return _solve_finite(qp, opt, bad)
     B, m, n = qp.G.shape
     scaled, sc = Scaling.of(qp)
     assert sc.zscale is not None  # Scaling.of always records z's natural size
@@ -59,6 +73,12 @@ def _solve_interior_point(qp: QP, opt: NativeOptions) -> NativeSolution:
         return z, sc.duals(inner.info.duals, sc.s), nu
 
     z, lam, nu = unscaled()
+    if bool(solved.any()):
+        refined = _refine_feasibility(qp, z, solved)
+        if refined is not None:
+            z = refined
+            inner.z = z if sc.identity else z / sc.sigma[:, None]  # σ: a power of two
+            inner._factor = None
     # On the original data (the equality rows may have been transformed), with σ as the
     # scale of z; the compiled version also gives the residuals.
     ok, res = _certify(qp, z, lam, nu, inner.violated, CERTIFY_TOL, sc.zscale)
@@ -77,24 +97,149 @@ def _solve_interior_point(qp: QP, opt: NativeOptions) -> NativeSolution:
                 res = None  # the multipliers changed
         status = torch.where(solved & ~ok, FAILED, status)
     inner.info = replace(inner.info, status=status)  # FAILED: no gradient either
-    if res is not None:
-        primal, dual = res[:, 0], res[:, 1]
-    else:
-        Q, q, G, h, A, b = qp.Q, qp.q, qp.G, qp.h, qp.A, qp.b
-        r_d = _mv(Q, z) + q + _mtv(G, lam)
-        if A is not None:
-            r_d = r_d + _mtv(A, nu)
-        primal = torch.zeros(B, dtype=qp.dtype, device=qp.device)
-        if m:
-            primal = torch.where(inner.violated, 0.0, _mv(G, z) - h).clamp_min(0).amax(-1)
-        if A is not None:
-            assert b is not None
-            primal = torch.maximum(primal, (_mv(A, z) - b).abs().amax(-1))
-        dual = r_d.abs().amax(-1)
+    # The residuals of what is returned, every row counted (see residuals()).
+    primal, dual = (res[:, 0], res[:, 1]) if res is not None else residuals(qp, z, lam, nu)
     info = replace(inner.info, status=status, primal_residual=primal,
                    dual_residual=dual, duals=lam, eq_duals=nu)
     return NativeSolution(z, info, qp, inner.binding, nu, inner.violated, rho,
                           inner.delta, inner=inner, scaling=sc)
+
+
+def _non_finite(qp: QP) -> Tensor | None:
+    """(B,) bool: the instances whose data hold a NaN or inf, or None if none does (one
+    reduction per field settles that; the fields are batched to B here)."""
+    fields = [x for x in (qp.Q, qp.q, qp.G, qp.h, qp.A, qp.b) if x is not None]
+    if all(bool(torch.isfinite(x.sum())) for x in fields):
+        return None
+    bad = torch.zeros(qp.G.shape[0], dtype=torch.bool, device=qp.G.device)
+    for x in fields:
+        bad = bad | ~torch.isfinite(x).flatten(1).all(-1)
+    return bad if bool(bad.any()) else None
+
+
+def _solve_finite(qp: QP, opt: NativeOptions, bad: Tensor) -> NativeSolution:
+    """The batch with its instances ``bad`` (NaN or inf data, which only
+    ``QP(..., check_values=False)`` lets through) reported FAILED with z = 0, λ = 0 and the
+    residuals of that z on their data as they are (NaN or inf where the data make them
+    so); nothing non-finite reaches the solvers, which see the trivial problem
+    ``min ½‖z‖²`` (no binding row) in their place. The other instances are solved as
+    usual, and the FAILED ones get no gradient."""
+    B, m, n = qp.G.shape
+
+    def put(x: Tensor, fill: Tensor | float) -> Tensor:
+        return torch.where(bad.view(-1, *[1] * (x.ndim - 1)), fill, x)
+
+    eye = torch.eye(n, dtype=qp.dtype, device=qp.device)
+    clean = QP.trusted(put(qp.Q, eye), put(qp.q, 0.0), put(qp.G, 0.0), put(qp.h, 1.0),
+                       None if qp.A is None else put(qp.A, 0.0),
+                       None if qp.b is None else put(qp.b, 0.0))
+    sol = _solve_interior_point(clean, opt)
+    keep = ~bad[:, None]
+    z = torch.where(keep, sol.z, 0.0)
+    lam = torch.where(keep, sol.info.duals, 0.0)
+    nu = None if sol.nu is None else torch.where(keep, sol.nu, 0.0)
+    idx = bad.nonzero().squeeze(-1)
+    sub = QP.trusted(qp.Q[idx], qp.q[idx], qp.G[idx], qp.h[idx],
+                     None if qp.A is None else qp.A[idx], None if qp.b is None else qp.b[idx])
+    primal, dual = residuals(sub, z[idx], lam[idx], None if nu is None else nu[idx])
+    status = torch.where(bad, FAILED, sol.info.status)
+    info = replace(sol.info, status=status, duals=lam, eq_duals=nu,
+                   active=sol.info.active & keep,
+                   primal_residual=sol.info.primal_residual.index_copy(0, idx, primal),
+                   dual_residual=sol.info.dual_residual.index_copy(0, idx, dual))
+    inner = sol.inner
+    assert inner is not None  # the interior-point path keeps its scaled solution
+    inner.info = replace(inner.info, status=torch.where(bad, FAILED, inner.info.status))
+    return NativeSolution(z, info, qp, sol.binding & keep, nu, sol.violated & keep,
+                          sol.rho * ~bad, sol.delta, inner=inner, scaling=sol.scaling)
+
+
+# Rounds of _refine_feasibility: each gains ≈ 16 digits (float64's), so this reaches a row
+# whose scale is float64's whole range away from z's.
+REFINE_ROUNDS = 24
+REFINE_TARGET = 1e-12  # the row violation, relative to the row's own terms, it stops at
+
+
+def _refine_feasibility(qp: QP, z: Tensor, candidates: Tensor) -> Tensor | None:
+    """Solved points (``candidates``, (B,) bool) moved onto their tight rows where they
+    violate a row by more than :data:`CERTIFY_TOL` of that row's own terms
+    ``Σ_i |g_ji z_i| + |h_j|``; None if no point needs it.
+
+    Why: the certificate allows each row ``CERTIFY_TOL · ‖g_j‖∞ · zscale`` besides its own
+    terms (so that a point at z ≈ 0 is judged by the problem's scale, not by rounding
+    noise), which in a row's own units is huge when its norm is far above the rest of
+    the problem's: a row scaled by 1e100, or acrl's HC+O facets Σ|wᵢaᵢ| ≤ 20 at |w| ≈ 1e20,
+    whose solved points violated the bound by 0.5–3.5 times. The solvers' z carries
+    rounding noise of ≈ 1e-16 · zscale in every direction; each round removes most of it
+    from the rows that are tight or violated (T) by the least-norm step onto them,
+    ``dz = C⁺ (h_T − C z)`` with C the rows of T at unit norm (the equality rows always
+    included). That moves z by no more than the noise (so stationarity is unaffected; the
+    certificate still decides) and gains up to float64's precision per round. A round is
+    kept only where it brings z closer to the rows it violates (the distance
+    ``(g_j·z − h_j)₊ / ‖g_j‖₂``); an instance stops when its violations are within
+    :data:`REFINE_TARGET` of the rows' own terms or a round no longer helps.
+    """
+    G, h, A, b = qp.G, qp.h, qp.A, qp.b
+    m = G.shape[1]
+    if m == 0 and A is None:
+        return None  # unconstrained: no row to violate
+
+    def measure(zz: Tensor, G: Tensor, h: Tensor, A: Tensor | None, b: Tensor | None
+                ) -> tuple[Tensor, Tensor, Tensor | None]:
+        """Per instance: the worst violation relative to the row's own terms, the worst
+        distance from a violated row, and the rows of T."""
+        gaps, owns, mats = [], [], []
+        tight = None
+        if m:
+            gaps.append(_mv(G, zz) - h)
+            owns.append(_mv(G.abs(), zz.abs()) + h.abs())
+            mats.append(G)
+            tight = gaps[0] >= -CERTIFY_TOL * owns[0]
+        if A is not None:
+            assert b is not None
+            gaps.append((_mv(A, zz) - b).abs())
+            owns.append(_mv(A.abs(), zz.abs()) + b.abs())
+            mats.append(A)
+        gap, own = torch.cat(gaps, 1), torch.cat(owns, 1)
+        norm = _row_norm(torch.cat(mats, 1))
+        over = gap > 0
+        ratio = torch.where(over, gap / own, 0.0).amax(-1)
+        dist = torch.where(over, gap / norm, 0.0).amax(-1)
+        return ratio, dist, tight
+
+    ratio, _, _ = measure(z, G, h, A, b)
+    todo = candidates & (ratio > CERTIFY_TOL)
+    if not bool(todo.any()):
+        return None
+    idx = todo.nonzero().squeeze(-1)
+    Gs, hs = G[idx], h[idx]
+    As = None if A is None else A[idx]
+    bs = None if b is None else b[idx]
+    zz = z[idx]
+    C_full = Gs if As is None else torch.cat([Gs, As], 1)
+    d_full = hs if bs is None else torch.cat([hs, bs], 1)
+    norm = _row_norm(C_full)
+    unit = norm > 0
+    norm = torch.where(unit, norm, 1.0)
+    C_unit = C_full / norm[..., None]
+    ratio, dist, tight = measure(zz, Gs, hs, As, bs)
+    live = ratio > REFINE_TARGET
+    for _ in range(REFINE_ROUNDS):
+        if not bool(live.any()):
+            break
+        use = unit if tight is None else unit & torch.cat(
+            [tight, torch.ones_like(unit[:, m:])], 1)
+        r = (d_full - _mv(C_full, zz)) / norm * use
+        cand = zz + _mv(torch.linalg.pinv(C_unit * use[..., None]), r)
+        ratio_new, dist_new, tight_new = measure(cand, Gs, hs, As, bs)
+        better = live & (dist_new < dist)
+        zz = torch.where(better[:, None], cand, zz)
+        ratio = torch.where(better, ratio_new, ratio)
+        dist = torch.where(better, dist_new, dist)
+        if tight is not None and tight_new is not None:
+            tight = torch.where(better[:, None], tight_new, tight)
+        live = better & (ratio > REFINE_TARGET)
+    return z.index_copy(0, idx, zz)
 
 
 def _solve_scaled(qp: QP, opt: NativeOptions, rho_rows: Tensor) -> NativeSolution:

@@ -6,9 +6,11 @@ raises because one instance of the batch is infeasible.
 
 Contract (native backend): every instance comes back SOLVED with a KKT certificate,
 RELAXED (infeasible, the ℓ1-elastic optimum) or FAILED (no certificate, Q not convex),
-always with a finite z. Bad data never reach the solver: :class:`~bilevel.qp.problem.QP` raises a
+always with a finite z and the residuals of that z (:class:`~bilevel.info.QPInfo`). Bad
+data never reach the solver: :class:`~bilevel.qp.problem.QP` raises a
 ValueError naming the field (non-finite or overflowing values, a non-symmetric Q, mixed
-dtypes or devices, shapes). A batch of 0 instances returns empty tensors. Gradients: an
+dtypes or devices, shapes); with ``check_values=False`` an instance with NaN or inf data
+comes back FAILED with z = 0. A batch of 0 instances returns empty tensors. Gradients: an
 instance whose upstream gradient is not finite gets NaN gradients (the others are
 unaffected); FAILED instances get zeros.
 """

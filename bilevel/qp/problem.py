@@ -5,9 +5,12 @@ B instances (B may be 0). Unbatched pieces broadcast over the batch, so a proble
 fixed Q and state-dependent constraints stores Q once.
 
 Validation (every error names the field): tensors of a floating dtype with the right
-dims and shapes; one dtype and one device for all fields — mixing them is rejected
-(:class:`DTypeMismatchError`, a ValueError and a TypeError), not promoted, because
-promotion would silently change the output's and the gradients' dtype; finite values
+dims and shapes (float64, float32, float16 or bfloat16: the native backend solves all of
+them in float64 and returns z and the report in the problem's dtype, a z beyond that
+dtype's range as FAILED with z = 0); one dtype and one device for all fields — mixing
+them is rejected (:class:`DTypeMismatchError`, a ValueError and a TypeError), not
+promoted, because promotion would silently change the output's and the gradients'
+dtype; finite values
 (an inf in float32 is reported as an overflow); a symmetric Q, to 1e-8 of each
 instance's max |Q| in float64 (100 ulps otherwise) — the solvers read one triangle, so a
 non-symmetric Q would be solved as a different problem and reported solved. Each check is
@@ -18,9 +21,11 @@ finite and whose Q is symmetric *by construction* (constants validated once, inp
 checked by the builder itself, e.g. :mod:`acrl.tasks`' facet builder): it keeps every
 structural check above (dims, shapes, dtypes, devices, batch sizes; no pass over the data)
 and skips the passes over the values (finiteness of each field, symmetry of Q), which are
-most of a small batch's construction cost. A NaN or inf then reaches the solver unnamed
-(the instance comes back FAILED or RELAXED instead of an error naming the field), so the
-default stays ``True``.
+most of a small batch's construction cost. A NaN or inf then reaches the solver unnamed:
+the native backend reports every instance whose data hold a non-finite value (h_j = +inf
+included) FAILED, with z = 0, zero gradients and its residuals computed on the data as
+they are (NaN or inf where the data make them so), instead of an error naming the field;
+the other instances of the batch are solved as usual. So the default stays ``True``.
 """
 
 from __future__ import annotations
@@ -59,7 +64,8 @@ def _check_structure(name: str, x: Tensor, ndim: int, owner: str) -> Tensor:
             f"got shape {tuple(x.shape)}"
         )
     if not x.dtype.is_floating_point:
-        raise TypeError(f"{owner}.{name} must be float32 or float64, got {x.dtype}")
+        raise TypeError(f"{owner}.{name} must be a floating-point tensor (float64, float32, "
+                        f"float16 or bfloat16), got {x.dtype}")
     return x if x.ndim == ndim + 1 else x.unsqueeze(0)
 
 

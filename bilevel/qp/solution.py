@@ -11,6 +11,7 @@ import torch
 from torch import Tensor
 
 from bilevel.info import FAILED, QPInfo
+from bilevel.qp.certify import residuals
 from bilevel.qp.kkt import KKTFactor, binding_kkt
 from bilevel.qp.problem import QP
 
@@ -72,7 +73,7 @@ class NativeSolution:
 
         A point the dtype cannot hold (|z| or a multiplier beyond float32's range: seen
         for FAILED instances, e.g. unbounded directions of a singular Q) is returned as
-        0, FAILED, so that the output stays finite.
+        0, FAILED, so that the output stays finite, with the residuals of that 0.
         """
         info = self.info
         z = self.z.to(dtype)
@@ -92,6 +93,16 @@ class NativeSolution:
                 if f in cast:
                     cast[f] = torch.where(over[:, None], 0.0, cast[f])
             nu = cast.get("eq_duals", nu)
+            idx = over.nonzero().squeeze(-1)
+            qp = self.qp
+            sub = QP.trusted(qp.Q[idx], qp.q[idx], qp.G[idx], qp.h[idx],
+                             None if qp.A is None else qp.A[idx],
+                             None if qp.b is None else qp.b[idx])
+            zero_nu = None if qp.A is None else qp.A.new_zeros(idx.numel(), qp.A.shape[1])
+            primal, dual = residuals(sub, qp.q.new_zeros(idx.numel(), qp.Q.shape[-1]),
+                                     qp.G.new_zeros(idx.numel(), qp.G.shape[1]), zero_nu)
+            for f, value in (("primal_residual", primal), ("dual_residual", dual)):
+                cast[f] = cast[f].index_copy(0, idx, value.to(dtype))
             if self.inner is not None:  # FAILED: no gradient (the backward runs there)
                 self.inner.info = replace(self.inner.info, status=cast["status"])
         info = replace(info, **cast)
