@@ -99,7 +99,7 @@ def _facet_lower(signs: Tensor, bound: float) -> Callable[[Tensor, Tensor], QP]:
             if _facet_data(base_np, S_np, w_np, y_np, G_np, q_np):
                 return QP(eye, torch.from_numpy(q_np), torch.from_numpy(G_np), h,
                           check_values=False)
-        _check_inputs(y, w)  # raises naming y or w where they are not finite
+        _check_inputs(y, w, n)  # raises naming y or w: a shape, or a NaN/inf
         # base and S·w never overlap (S is zero on the box rows, base on the facet rows):
         # base + S * w to the bit, as the compiled pass.
         G = torch.addcmul(base, S, w.to(torch.float64).unsqueeze(1))
@@ -122,9 +122,19 @@ def _contiguous(x: Tensor) -> np.ndarray:
     return np.ascontiguousarray((x.detach() if x.requires_grad else x).numpy())
 
 
-def _check_inputs(y: Tensor, w: Tensor) -> None:
-    """Reject NaN/inf in the builder's inputs, with :class:`~bilevel.QP`'s message naming
-    y or w (count, first index)."""
+def _check_inputs(y: Tensor, w: Tensor, n: int) -> None:
+    """Reject a y that is not (B, n), a w not of y's shape (one w per action: a wrong
+    width gave a bare broadcast error), and NaN/inf in either, with
+    :class:`~bilevel.QP`'s message naming y or w (count, first index)."""
+    for name, x in (("y", y), ("w", w)):
+        if not isinstance(x, Tensor):
+            raise TypeError(f"{_INPUT_OWNER}.{name} must be a torch.Tensor, got "
+                            f"{type(x).__name__}")
+    if y.ndim != 2 or y.shape[1] != n:
+        raise ValueError(f"{_INPUT_OWNER}.y has shape {tuple(y.shape)}, expected (B, {n})")
+    if w.shape != y.shape:
+        raise ValueError(f"{_INPUT_OWNER}.w has shape {tuple(w.shape)}, expected "
+                         f"{tuple(y.shape)} (one w per action y)")
     check_field("y", y, 1, owner=_INPUT_OWNER)
     check_field("w", w, 1, owner=_INPUT_OWNER)
 
@@ -150,12 +160,13 @@ def _facet_data_py(base, S, w, y, G, q):  # pragma: no cover - compiled
 _facet_data = njit(cache=True)(_facet_data_py) if NUMBA else None
 
 
-def _auxiliary_lower(bound: float, eps: float) -> Callable[[Tensor, Tensor], QP]:
+def _auxiliary_lower(n: int, bound: float, eps: float) -> Callable[[Tensor, Tensor], QP]:
     """Σ|wᵢaᵢ| ≤ bound with auxiliaries t: z = (a, t), wᵢaᵢ − tᵢ ≤ 0, −wᵢaᵢ − tᵢ ≤ 0,
     Σt ≤ bound, |a| ≤ 1; objective ½‖a − y‖² + ε/2‖t − |w∘clip(y)|‖²."""
 
     def lower(y: Tensor, w: Tensor) -> QP:
-        B, n = y.shape
+        _check_inputs(y, w, n)
+        B = y.shape[0]
         y64, w64 = y.to(torch.float64), w.to(torch.float64)
         Q = torch.diag(torch.cat([torch.ones(n), torch.full((n,), eps)])).to(torch.float64)
         t_ref = (w64 * y64.clamp(-1, 1)).abs()
@@ -213,7 +224,7 @@ def half_cheetah_o(formulation: str = "facets", eps: float = 1e-6) -> Task:
     if formulation == "facets":
         lower, aux = _facet_lower(signs, bound), 0
     elif formulation == "auxiliary":
-        lower, aux = _auxiliary_lower(bound, eps), n
+        lower, aux = _auxiliary_lower(n, bound, eps), n
     else:
         raise ValueError(f"unknown formulation {formulation!r}; choose facets or auxiliary")
 

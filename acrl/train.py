@@ -153,8 +153,49 @@ def _plot(evals: list[dict[str, float]], path: Path, title: str) -> None:
     plt.close(fig)
 
 
+# The integer settings and their smallest valid value (a key path into the configuration).
+INTEGER_SETTINGS = (("total_steps", 1), ("num_envs", 1), ("threads", 1), ("seed", 0),
+                    ("eval.every", 1), ("eval.episodes", 1), ("eval.seed", 0),
+                    ("eval.bench_actions", 0))
+
+
+def check_config(cfg: dict[str, Any]) -> None:
+    """Raise a ValueError naming the first setting outside its valid range (the message
+    says the range), before :func:`run` writes anything.
+
+    Why here and not where each is read: ``total_steps=0`` trained nothing and reported
+    "steps 0" with exit 0, ``eval.every=0`` divided by zero and ``num_envs=0`` indexed an
+    empty batch, each after ``config.yaml`` was written. The mode, the task's options
+    and the PPO settings are checked by building them (their own messages).
+    """
+    for key, low in INTEGER_SETTINGS:
+        value: Any = cfg
+        for part in key.split("."):
+            value = value[part]
+        if isinstance(value, bool) or not isinstance(value, int) or value < low:
+            raise ValueError(f"{key} must be an integer ≥ {low}, got {value!r}")
+    hidden = cfg["hidden"]
+    if not isinstance(hidden, list | tuple) or not hidden or not all(
+            isinstance(h, int) and not isinstance(h, bool) and h >= 1 for h in hidden):
+        raise ValueError(f"hidden must be a non-empty list of integers ≥ 1, got {hidden!r}")
+    for key, low in (("projection_coef", 0.0), ("init_log_std", -math.inf)):
+        value = cfg[key]
+        if isinstance(value, bool) or not isinstance(value, int | float) or not (
+                math.isfinite(value) and value >= low):
+            where = "a finite number" + ("" if low == -math.inf else f" ≥ {low:g}")
+            raise ValueError(f"{key} must be {where}, got {value!r}")
+    policy_mode(cfg["mode"])
+    make_task_from(cfg)
+    try:
+        PPOConfig(**cfg["train"], seed=int(cfg["seed"]))
+    except TypeError as exc:  # an unknown train.* key, or a value of the wrong type
+        raise ValueError(f"train: {exc}") from exc
+
+
 def run(cfg: dict[str, Any], run_dir: Path) -> dict[str, Any]:
-    """Train ``cfg`` into ``run_dir`` and evaluate; returns the final summary."""
+    """Train ``cfg`` into ``run_dir`` and evaluate; returns the final summary. The
+    configuration is checked first (:func:`check_config`): a bad one writes nothing."""
+    check_config(cfg)
     run_dir = Path(run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
     torch.set_num_threads(int(cfg["threads"]))

@@ -13,6 +13,7 @@ wires Hydra's command line to it.
 from __future__ import annotations
 
 import os
+import shutil
 import sys
 from pathlib import Path
 
@@ -29,14 +30,23 @@ from acrl.train import run  # noqa: E402
 @hydra.main(version_base=None, config_path="pkg://acrl.conf", config_name="acrl")
 def main(cfg: DictConfig) -> None:
     plain = OmegaConf.to_container(cfg, resolve=True)
+    run_dir = Path(HydraConfig.get().runtime.output_dir)
     try:
-        out = run(plain, Path(HydraConfig.get().runtime.output_dir))
+        out = run(plain, run_dir)
     except ValueError as exc:
+        _drop_if_unused(run_dir)
         print(f"error: {exc}", file=sys.stderr)
         sys.exit(2)
     print(f"return {out['return']:.1f}, executed violations {out['violations']:.0f}, "
           f"steps {out['steps']}")
     print(f"run folder: {out['run_dir']}")
+
+
+def _drop_if_unused(run_dir: Path) -> None:
+    """A refused run writes nothing: remove the folder Hydra made for it when it holds
+    nothing but Hydra's own files (run() checks the configuration before writing)."""
+    if run_dir.is_dir() and all(p.name in (".hydra", "acrl.log") for p in run_dir.iterdir()):
+        shutil.rmtree(run_dir, ignore_errors=True)
 
 
 if __name__ == "__main__":

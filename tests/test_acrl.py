@@ -98,3 +98,89 @@ def test_bad_mode_exits_with_status_2(tmp_path: Path):
                            f"hydra.run.dir={tmp_path / 'x'}"], cwd=tmp_path,
                           capture_output=True, text=True, timeout=120)
     assert done.returncode == 2 and "unknown mode" in done.stderr
+
+
+@pytest.mark.parametrize("scale", [1e10, 1e20, 1e50, 1e100, 1e300])
+def test_hc_o_at_huge_joint_velocities_is_solved_within_the_bound(scale: float):
+    """Issue 28, row 6: at |w| ≳ 1e20 the projections came back SOLVED while the executed
+    action exceeded Σ|wᵢaᵢ| ≤ 20 by 0.5–3.5 times the bound (the certificate's z-scale
+    floor let the rounding noise of z through, ×|w| in the constraint's units)."""
+    task = make_task("hc_o")
+    g = torch.Generator().manual_seed(0)
+    y = 2 * torch.randn(16, 6, generator=g, dtype=torch.float64)
+    w = scale * torch.randn(16, 6, generator=g, dtype=torch.float64)
+    z, info = QPLayer("native", "detached")(task.lower(y, w))
+    assert bool((info.status == 0).all())
+    assert float(task.violation(z, w).max()) <= 1e-9 * 20
+
+
+@pytest.mark.parametrize("grad", [False, True])
+def test_hc_o_with_a_wrong_width_w_names_the_expected_shape(grad: bool):
+    """Issue 28: a w of the wrong width gave a bare broadcast error."""
+    task = make_task("hc_o")
+    y = torch.zeros(4, 6, requires_grad=grad)
+    for w in (torch.ones(4, 5, dtype=torch.float64), torch.ones(3, 6, dtype=torch.float64)):
+        with pytest.raises(ValueError, match=r"acrl lower level\.w has shape \(\d, \d\), "
+                                             r"expected \(4, 6\) \(one w per action y\)"):
+            task.lower(y, w)
+    with pytest.raises(ValueError, match=r"acrl lower level\.y has shape \(4, 5\), "
+                                         r"expected \(B, 6\)"):
+        task.lower(torch.zeros(4, 5), torch.ones(4, 6, dtype=torch.float64))
+    aux = make_task("hc_o", formulation="auxiliary")
+    with pytest.raises(ValueError, match=r"acrl lower level\.w has shape \(4, 5\)"):
+        aux.lower(y, torch.ones(4, 5, dtype=torch.float64))
+
+
+BAD_SETTINGS = [
+    ("total_steps", 0, "total_steps must be an integer ≥ 1, got 0"),
+    ("total_steps", -100, "total_steps must be an integer ≥ 1, got -100"),
+    ("total_steps", "abc", "total_steps must be an integer ≥ 1, got 'abc'"),
+    ("eval.every", 0, "eval.every must be an integer ≥ 1, got 0"),
+    ("num_envs", 0, "num_envs must be an integer ≥ 1, got 0"),
+    ("eval.episodes", 0, "eval.episodes must be an integer ≥ 1, got 0"),
+    ("eval.bench_actions", -1, "eval.bench_actions must be an integer ≥ 0, got -1"),
+    ("threads", 0, "threads must be an integer ≥ 1, got 0"),
+    ("seed", -1, "seed must be an integer ≥ 0, got -1"),
+    ("seed", 1.5, "seed must be an integer ≥ 0, got 1.5"),
+    ("hidden", [64, 0], "hidden must be a non-empty list of integers ≥ 1, got [64, 0]"),
+    ("projection_coef", -1.0, "projection_coef must be a finite number ≥ 0, got -1.0"),
+    ("mode", "bogus", "unknown mode 'bogus'"),
+    ("train.num_steps", 0, "PPOConfig.num_steps must be a positive integer, got 0"),
+]
+
+
+@pytest.mark.parametrize("key, value, message", BAD_SETTINGS)
+def test_invalid_settings_are_refused_before_anything_is_written(tmp_path: Path, key: str,
+                                                                 value, message: str):
+    """Issue 28, row 8: total_steps=0 ran ('steps 0', rc 0), eval.every=0 raised
+    ZeroDivisionError, num_envs=0 an IndexError, and refused runs left config.yaml. Each
+    setting is now checked, naming the key and its valid range, before run() writes."""
+    from acrl.bench import default_config
+    from acrl.train import run
+
+    cfg = default_config("hc_o", num_envs=4)
+    *parents, last = key.split(".")
+    node = cfg
+    for part in parents:
+        node = node[part]
+    node[last] = value
+    with pytest.raises(ValueError) as err:
+        run(cfg, tmp_path / "x")
+    assert message in str(err.value)
+    assert list(tmp_path.iterdir()) == []
+
+
+@pytest.mark.parametrize("override, message", [
+    ("total_steps=0", "total_steps must be an integer ≥ 1, got 0"),
+    ("eval.every=0", "eval.every must be an integer ≥ 1, got 0"),
+    ("num_envs=0", "num_envs must be an integer ≥ 1, got 0")])
+def test_invalid_numbers_exit_2_and_leave_no_folder(tmp_path: Path, override: str,
+                                                    message: str):
+    """The command line: exit 2 with the message, and the folder Hydra made is removed."""
+    run_dir = tmp_path / "x"
+    done = subprocess.run([sys.executable, str(ROOT / "examples" / "acrl.py"), override,
+                           "progress=false", f"hydra.run.dir={run_dir}"], cwd=tmp_path,
+                          capture_output=True, text=True, timeout=120)
+    assert done.returncode == 2, (done.returncode, done.stderr[-2000:])
+    assert f"error: {message}" in done.stderr and "Traceback" not in done.stderr
+    assert list(tmp_path.iterdir()) == []
