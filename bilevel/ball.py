@@ -26,6 +26,7 @@ import torch
 from torch import Tensor, nn
 
 from bilevel.info import SOLVED, QPInfo
+from bilevel.qp.problem import check_field
 
 Gradient = Literal["implicit", "detached"]
 
@@ -39,6 +40,9 @@ class BallProblem:
         radius: (B,) or a scalar, > 0.
         center: (B, k) or (k,) or ``None`` (the origin), k = the number of ``dims``.
         dims: the coordinates the ball constrains (``None``: all n).
+
+    y and the center must be finite: a NaN or inf is a ValueError naming the field (as for
+    a :class:`~bilevel.QP`), not a NaN z reported SOLVED.
     """
 
     y: Tensor
@@ -50,6 +54,7 @@ class BallProblem:
         if not isinstance(self.y, Tensor) or self.y.ndim != 2:
             shape = getattr(self.y, "shape", type(self.y).__name__)
             raise ValueError(f"BallProblem.y must be a (B, n) tensor, got {shape}")
+        check_field("y", self.y, 1, owner="BallProblem")
         radius = torch.as_tensor(self.radius, dtype=self.y.dtype, device=self.y.device)
         radius = radius.expand(self.y.shape[0]) if radius.ndim == 0 else radius
         if radius.shape != (self.y.shape[0],):
@@ -59,9 +64,14 @@ class BallProblem:
             raise ValueError("BallProblem.radius must be finite and > 0")
         self.radius = radius
         k = self.y.shape[1] if self.dims is None else len(self.dims)
-        if self.center is not None and self.center.shape[-1] != k:
-            raise ValueError(f"BallProblem.center must have {k} entries per instance, "
-                             f"got shape {tuple(self.center.shape)}")
+        if self.center is not None:
+            if not isinstance(self.center, Tensor):
+                raise TypeError("BallProblem.center must be a torch.Tensor or None, got "
+                                f"{type(self.center).__name__}")
+            check_field("center", self.center, 1, owner="BallProblem")  # dims, finite
+            if self.center.shape[-1] != k:
+                raise ValueError(f"BallProblem.center must have {k} entries per instance, "
+                                 f"got shape {tuple(self.center.shape)}")
 
 
 class BallLayer(nn.Module):

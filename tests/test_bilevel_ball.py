@@ -63,3 +63,19 @@ def test_policy_executes_feasible_actions_in_every_mode():
                                layer=layer, init_log_std=0.0)
         step = policy.act(obs, None)
         assert float((step.action**2).sum(-1).max()) <= 0.05 + 1e-7, mode
+
+
+@pytest.mark.parametrize("field", ["y", "center"])
+@pytest.mark.parametrize("value", [float("nan"), float("inf"), float("-inf")])
+def test_non_finite_point_or_center_is_an_error_naming_it(field, value):
+    """Issue 28, row 7: BallLayer()(BallProblem(tensor([[nan, 0.]]), 1.0)) returned a NaN z
+    with status SOLVED. A NaN or inf in y or the center is now an error naming the field,
+    as for a QP."""
+    y = torch.tensor([[0.5, 0.0], [3.0, 4.0]])
+    center = torch.zeros(2, 2)
+    (y if field == "y" else center)[1, 0] = value
+    with pytest.raises(ValueError, match=rf"BallProblem\.{field} contains NaN or inf .*index "
+                                         r"\(1, 0\)"):
+        BallLayer()(BallProblem(y, 1.0, center))
+    with pytest.raises(ValueError, match=r"BallProblem\.y contains NaN"):
+        BallProblem(torch.tensor([[float("nan"), 0.0]]), 1.0)
