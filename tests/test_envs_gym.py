@@ -74,6 +74,33 @@ def test_bad_actions_and_names_raise_clearly():
         env.reset(options={"instanse": 1})
     with pytest.raises(ValueError, match="instance must be"):
         env.reset(options={"instance": 4})
+    # Issue 28: True was taken as instance 1 (a bool is an int to Python), 1.0 refused
+    # only by accident of the isinstance test: every non-integer is named.
+    for bad in (True, False, np.True_, 1.0, "1"):
+        with pytest.raises(ValueError, match=r"instance must be an int in \[0, 4\), got"):
+            env.reset(options={"instance": bad})
+
+
+@pytest.mark.parametrize("vector", [False, True])
+def test_actions_beyond_the_simulators_range_name_the_action(vector):
+    """Issue 28, row 11: step(np.full(5, 1e39)) (finite, but inf once cast to the
+    simulator's float32) failed deep in the lower level with "QP.least_squares.r contains
+    NaN"; the action is now named, with the range it must lie in."""
+    env = DQCTVectorEnv(2, **POOL) if vector else DQCTEnv(**POOL)
+    env.reset(seed=0)
+    shape = (2, 5) if vector else (5,)
+    for value in (1e39, -1e39, 1e300):
+        a = np.zeros(shape)
+        a[..., 1] = value
+        with pytest.raises(ValueError, match=r"action entries must lie within ±[0-9.e+]+ "
+                                             r"\(the normalised action times the velocity "
+                                             r"limits must fit the simulator's "
+                                             r"torch\.float32\); got .*e\+(39|300)"):
+            env.step(a)
+    a = np.zeros(shape)
+    a[..., 1] = 1e30  # far outside [-1, 1], within range: saturated by the simulator
+    out = env.step(a)
+    assert np.isfinite(out[0]).all()
 
 
 def _rollout(env, seed, steps=15):

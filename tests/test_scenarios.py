@@ -307,3 +307,12 @@ def test_generation_time():
             S.generate(name, rng)
         per = (time.perf_counter() - t0) / 5
         assert per < 0.25, (name, per)  # ~15-30 ms on a 2-core CPU; generous for CI noise
+
+
+@pytest.mark.parametrize("size", [-1, 0, 2.5, True, "4"])
+def test_training_pool_size_must_be_a_positive_integer(size):
+    """Issue 28, row 13: training_pool("left", -1, seed=0) returned [] (an empty pool the
+    simulator then fails on far from the cause)."""
+    for fn in (S.training_pool, S.training_params):
+        with pytest.raises(ValueError, match=rf"size must be an integer ≥ 1, got {size!r}"):
+            fn("left", size, seed=0)

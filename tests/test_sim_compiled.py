@@ -137,9 +137,9 @@ def test_subset_observation_and_separate_context() -> None:
 
 def test_compiled_flag_is_validated() -> None:
     pool = scenarios.stack(scenarios.training_pool("left", 2))
-    with pytest.raises(ValueError, match="float32 or float64"):
-        DQCTSim(pool, 2, dtype=torch.float16, compiled=True)
-    assert DQCTSim(pool, 2, dtype=torch.float16)._world is None  # auto: torch path
+    for compiled in (True, None):  # float16 is refused whatever the path (issue 28)
+        with pytest.raises(ValueError, match=r"torch\.float32 or torch\.float64"):
+            DQCTSim(pool, 2, dtype=torch.float16, compiled=compiled)
     assert DQCTSim(pool, 2, compiled=False)._world is None
     assert DQCTSim(pool, 2)._world is not None
 

@@ -433,3 +433,12 @@ def test_descent_direction_where_the_field_is_flat_is_not_noise(pool, compiled, 
     obs = info["final_obs"]  # (the step ended in a collision)
     assert float(obs[0, 2]) == 20.0  # the saturated distance / 5
     assert float(obs[0, 5:7].abs().max()) == 0.0
+
+
+@pytest.mark.parametrize("dtype", [torch.float16, torch.bfloat16, torch.int64, "float32"])
+def test_dtypes_other_than_float32_and_float64_are_refused_at_construction(pool, dtype):
+    """Issue 28, row 12: DQCTSim(pool, 3, dtype=torch.float16) was accepted and reset()
+    then failed inside torch with a c10::Half conversion error."""
+    with pytest.raises(ValueError, match=r"dtype must be torch\.float32 or torch\.float64, "
+                                         rf"got {dtype!r}"):
+        DQCTSim(pool, 3, dtype=dtype)

@@ -39,15 +39,24 @@ def _fps(dt: float) -> int | float:
     return int(round(fps)) if abs(fps - round(fps)) < 1e-9 and round(fps) > 0 else fps
 
 
-def _check_actions(actions: Any, shape: tuple[int, ...]) -> np.ndarray:
+def _check_actions(actions: Any, shape: tuple[int, ...], scale: Tensor) -> np.ndarray:
+    """The action as float64, of ``shape``, finite, and small enough that the command it
+    asks for (``action · scale``, the velocity limits) is finite in the simulator's dtype
+    (``scale``'s): a finite 1e39 was inf in float32 and failed deep in the lower level."""
     try:
         a = np.asarray(actions, dtype=np.float64)
     except (TypeError, ValueError) as e:
         raise ValueError(f"action must be a numeric array of shape {shape}: {e}") from e
     if a.shape != shape:
         raise ValueError(f"action must have shape {shape}, got {a.shape}")
+    shown = a.tolist() if a.size <= 10 else "..."
     if not np.isfinite(a).all():
-        raise ValueError(f"action contains NaN or inf: {a.tolist() if a.size <= 10 else '...'}")
+        raise ValueError(f"action contains NaN or inf: {shown}")
+    limit = torch.finfo(scale.dtype).max / max(1.0, float(scale.abs().max()))  # cast, scaled
+    if not (np.abs(a) <= limit).all():
+        raise ValueError(f"action entries must lie within ±{limit:.3g} (the normalised action "
+                         f"times the velocity limits must fit the simulator's {scale.dtype}); "
+                         f"got {shown}")
     return a
 
 

@@ -91,9 +91,8 @@ class DQCTEnv(gym.Env):
         if options:
             raise ValueError(f"unknown reset option(s) {sorted(options)}; valid: ['instance']")
         if instance is not None:
-            if not isinstance(instance, (int, np.integer)) or not 0 <= instance < len(
-                self.sim.pool
-            ):
+            if (isinstance(instance, bool) or not isinstance(instance, int | np.integer)
+                    or not 0 <= instance < len(self.sim.pool)):  # (True was instance 1)
                 raise ValueError(
                     f"instance must be an int in [0, {len(self.sim.pool)}), got {instance!r}"
                 )
@@ -111,7 +110,7 @@ class DQCTEnv(gym.Env):
     def step(self, action: Any) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
         if self._context is None:
             raise RuntimeError("call reset() before step()")
-        a = _check_actions(action, (self.sim.act_dim,))
+        a = _check_actions(action, (self.sim.act_dim,), self._scale)
         if self._terminal is not None:  # stepping on: the sim has already autoreset
             self._terminal = None
             self._trail = [self._xy(self.sim.state[0])]

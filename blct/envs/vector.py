@@ -109,7 +109,7 @@ class DQCTVectorEnv(gym.vector.VectorEnv):
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, dict[str, Any]]:
         if self._context is None:
             raise RuntimeError("call reset() before step()")
-        a = _check_actions(actions, (self.num_envs, self.sim.act_dim))
+        a = _check_actions(actions, (self.num_envs, self.sim.act_dim), self._scale)
         y = torch.as_tensor(a, dtype=self.sim.dtype, device=self.device) * self._scale
         z, status = self.project(y, self._context)
         obs, reward, term, trunc, self._context, sim_info = self.sim.step(z)

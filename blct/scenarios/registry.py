@@ -127,8 +127,12 @@ def training_params(
     (stream ``[k, 3, seed, j]``, never a hard-test stream) and come after the standard
     ones, so ``hard_fraction = 0`` is the standard pool as before, instance for instance.
     Hard-regime training instances are not verified by the planner: a few are unsolvable.
+    ``size`` must be an integer ≥ 1 (a negative one gave an empty pool, which failed far
+    from the cause).
     """
     _module(name)
+    if isinstance(size, bool) or not isinstance(size, int | np.integer) or size < 1:
+        raise ValueError(f"size must be an integer ≥ 1, got {size!r}")
     if seed < 0:
         raise ValueError("seed must be non-negative")
     if not 0.0 <= float(hard_fraction) <= 1.0:

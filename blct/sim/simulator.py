@@ -77,7 +77,7 @@ class DQCTSim(Observing):
         seed: seed of instance draws and of the locomotion model's draws.
         fixed_assignment: environment i always runs instance ``i % len(pool)`` (for
             evaluation on a fixed test set) instead of random draws.
-        device / dtype: where and in what precision to simulate.
+        device / dtype: where and in what precision (float32 or float64) to simulate.
         context: which lower level the context is for: ``"qp"`` (the QP's constraint rows,
             :func:`blct.lower.qp.constraint_rows`) or ``"nls"`` (velocity rows, state
             and nearest walls, :func:`blct.lower.nls.nls_context`).
@@ -105,8 +105,8 @@ class DQCTSim(Observing):
             raise ValueError(f"num_envs must be a positive int, got {num_envs!r}")
         if context not in CONTEXTS:
             raise ValueError(f"unknown context {context!r}; choose one of {CONTEXTS}")
-        if not isinstance(dtype, torch.dtype) or not dtype.is_floating_point:
-            raise ValueError(f"dtype must be a floating torch.dtype, got {dtype!r}")
+        if dtype not in (torch.float32, torch.float64):  # (float16: reset() failed in torch)
+            raise ValueError(f"dtype must be torch.float32 or torch.float64, got {dtype!r}")
         self.context_kind = context
         self.params = params or SimParams()
         # The device tensors report ("cuda:0", not "cuda"): compared against on every step.
