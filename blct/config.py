@@ -25,7 +25,7 @@ def _non_negative(obj: Any, *names: str) -> None:
 
 @dataclass(frozen=True)
 class TeamParams:
-    """Robot team (DESIGN §4 defaults): link, footprints and anisotropic velocity limits.
+    """Robot team (docs/design.md §4.6 defaults): link, footprints and anisotropic velocity limits.
 
     The one description of the team's dimensions: the simulator, the lower level, the map
     generators and the solvability pre-check (there under its old name
@@ -68,12 +68,12 @@ class TeamParams:
 
 @dataclass(frozen=True)
 class LowerParams:
-    """The DQCT lower-level QP (DESIGN §4)."""
+    """The DQCT lower-level QP (docs/design.md §4.2)."""
 
     alpha: float = 0.5  # control-barrier rate: n·v ≥ −α (d − d_safe)/Δt
     d_safe: float = 0.05  # safety margin kept from walls (m)
     # ε, weight of the robots' own yaw-rate tracking. Large on purpose: with a small ε
-    # (DESIGN's 0.05) turning a robot is the cheapest way out of a barrier row, so the
+    # (the first choice, 0.05) turning a robot is the cheapest way out of a barrier row, so the
     # QP swings robots broadside at a neck's mouth, where the turn back is then forbidden
     # (deadlock). With ε = 10 it slows the team instead and the heading stays the policy's
     # (docs/robustness.md, "The lower level's yaw weight").

@@ -1,5 +1,5 @@
 """The lower level's yaw weight ε: a binding barrier row slows the team, it does not spin
-a robot (blct.lower.qp; why ε = 10 and not DESIGN's 0.05: docs/robustness.md)."""
+a robot (blct.lower.qp; why ε = 10 and not the first 0.05: docs/design.md §4.2)."""
 
 from __future__ import annotations
 
@@ -38,7 +38,7 @@ def test_default_slows_the_team_and_keeps_the_commanded_headings():
 
 
 def test_a_small_yaw_weight_spins_the_robot_to_gain_speed():
-    """DESIGN's ε = 0.05: robot 1 turns at its full yaw rate for 5 cm/s of speed."""
+    """The first ε = 0.05 (docs/design.md §4.2): robot 1 turns at full yaw rate for 5 cm/s."""
     z = _executed(0.05)
     assert float(z[3]) > 0.9
     assert float(z[0]) > 0.15

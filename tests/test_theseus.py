@@ -322,7 +322,7 @@ def test_dqct_nls_gradients_match_finite_differences(yaw_weight, tol_unrolled):
     linear rows are active (its Gauss–Newton Hessian drops the rows' curvature).
 
     Unrolled through Gauss–Newton, the derivative on curved rows is as good as the
-    derivative iteration has converged when the primal one stops: 2.7e-4 with DESIGN's
+    derivative iteration has converged when the primal one stops: 2.7e-4 with the first
     yaw weight ε = 0.05, 2.2e-2 with the default ε = 10 (measured; more iterations do not
     change it, the solve has converged). Linear-row instances stay exact with both."""
     params = SimParams() if yaw_weight is None else SimParams(

@@ -5,7 +5,7 @@ The upper network gives μ(s). A *lower level* — any callable ``lower(y, conte
 solves it. Any other *layer* callable as ``z, info = layer(problem)`` with a ``gradient``
 attribute works the same way, e.g. :class:`~bilevel.NLSLayer` with a builder returning a
 :class:`~bilevel.NLSProblem` (a nonlinear lower level). Where the Gaussian sits, and how
-∂/∂φ crosses the lower level, is the gradient mode (DESIGN §3):
+∂/∂φ crosses the lower level, is the gradient mode (docs/design.md §3):
 
 =====================  ======================  ===========  ==============================
 mode                   distribution            executed     ∂ log π / ∂φ through z*

@@ -1,4 +1,4 @@
-"""Planning baselines of DESIGN §5: A* and RRT*, and the one tracking controller they share.
+"""Planning baselines of docs/design.md §5: A* and RRT*, and the one tracking controller they share.
 
 >>> from blct.baselines import AStarPlanner, evaluate_planner
 >>> result, plans = evaluate_planner(AStarPlanner(), "left")  # doctest: +SKIP

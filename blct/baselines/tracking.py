@@ -19,7 +19,7 @@ velocity boxes (scaling, unlike projection, keeps the direction of motion, so th
 stays on the checked path), then passed through the
 velocity-limit rows of the DQCT lower level (:func:`blct.lower.qp.box_only` with the
 :class:`~blct.lower.qp.DQCTLowerLevel` objective and ``QPLayer("native", "detached")``),
-as the baselines of DESIGN §5 prescribe; for a scaled command that QP is a no-op up to
+as the baselines of docs/design.md §5 prescribe; for a scaled command that QP is a no-op up to
 solver tolerance. Collision rows are *not* used: avoiding walls is the planner's job.
 
 :class:`PlannedController` plans every instance before the episode (recording each

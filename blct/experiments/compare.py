@@ -13,7 +13,7 @@ test instances of each scenario and writes into one folder:
 * ``gifs/<scenario>-<method>.gif`` — test instance 0 of every scenario and method;
 * ``summary.json`` — every number above plus the per-instance arrays.
 
-Methods (DESIGN §5): ``astar`` (:class:`~blct.baselines.AStarPlanner`, default
+Methods (docs/design.md §5): ``astar`` (:class:`~blct.baselines.AStarPlanner`, default
 configuration), ``rrtstar`` (:class:`~blct.baselines.RRTStarPlanner`, first-solution
 mode, 1 s budget), both tracked by the shared :class:`~blct.baselines.PathTracker`;
 ``rl`` (a ``lower=none`` checkpoint) and ``blct`` (a QP ``detached`` checkpoint).
@@ -224,7 +224,7 @@ def run_comparison(
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     threads = torch.get_num_threads()
-    torch.set_num_threads(1)  # planning time is defined on one thread (DESIGN §5)
+    torch.set_num_threads(1)  # planning time is defined on one thread (docs/design.md §5)
     start = time.perf_counter()
     # untimed warm-up of the simulator and the native QP (its compiled kernel loads once)
     warm = scenarios.test_set(scen[0])[0]

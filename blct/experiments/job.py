@@ -44,7 +44,7 @@ def compose(overrides: Sequence[str] = ()) -> dict[str, Any]:
     return plain
 
 
-#: The plain tracking model's keys (lag and white noise, DESIGN §7).
+#: The plain tracking model's keys (lag and white noise, docs/design.md §7).
 TRACKING_KEYS = ("sim.tracking_tau", "sim.tracking_noise")
 
 

@@ -70,7 +70,7 @@ def run_evaluation(ppo: PPO, cfg: dict[str, Any], run_dir: Path) -> dict[str, An
     locomotion preset of ``eval.worlds`` on every split of ``eval.splits``, over
     ``eval.noise_seeds`` seeds (:func:`blct.experiments.robustness.robustness_report`). Returns the
     summary (outcomes and timing together, as printed by the command)."""
-    torch.set_num_threads(1)  # planning time is defined on one thread (DESIGN §5)
+    torch.set_num_threads(1)  # planning time is defined on one thread (docs/design.md §5)
     name = cfg["scenario"]["name"]
     k = (cfg.get("eval") or {}).get("instances")
     layouts = scenarios.test_set(name)[: int(k)] if k else None

@@ -9,7 +9,7 @@ For a desired team command ``y`` the executed command is
 
 with ``V(z) = (v₁, v₂)`` the robots' linear velocities. Everything is written in the
 payload frame, so the objective matrix W is a constant. ε (``sim.lower.yaw_weight``) is
-10, not DESIGN's 0.05: with a small ε a robot's yaw rate is the cheapest thing the QP can
+10 (docs/design.md §4.2): with a small ε a robot's yaw rate is the cheapest thing the QP can
 change against a barrier row, so near a neck it swings the robots broadside, and the turn
 back is then what the rows forbid (forward's hard split: 83 % with ε = 0.05, 98 % with 10,
 ideal world). ``z = 0`` satisfies every row

@@ -3,7 +3,7 @@
 The team command ``z`` is not what the robots do: each quadruped's own controller (on the
 real team, Unitree's or CHAMP's trot) tracks its share of it with a lag, bounded
 accelerations and errors. This module is that controller's stand-in in the kinematic
-world (DESIGN §7, "kinematic + locomotion preset"). Per robot ``k`` and step ``n``, in the
+world (docs/design.md §7, "kinematic + locomotion preset"). Per robot ``k`` and step ``n``, in the
 robot's own frame (forward ``v_x``, lateral ``v_y``, yaw rate ``ω``), with the command
 ``c = (v_x, v_y, ω)`` the team command asks of it:
 
@@ -46,7 +46,7 @@ Presets (:data:`PRESETS`, :func:`preset`). Where the values come from:
   (``chvmp/champ`` ``phase_generator.h``: swing phase 0.25 s;
   ``chvmp/robots`` ``go1_config/config/gait/gait.yaml``: ``stance_duration: 0.25``), has a
   0.5 s stride, and a trot's body sways laterally once per stride.
-* Lag ≥ 0.2 s, noise ≥ 0.1 m/s: the point at which DESIGN §7 measured the default BLCT
+* Lag ≥ 0.2 s, noise ≥ 0.1 m/s: the point at which docs/design.md §7 measured the default BLCT
   policy dropping from 100 % to 69–81 % success. For scale, a Go1 Air driven through its
   Wi-Fi command path shows 206.7 ms mean latency, std < 53 ms (Gyrichidi et al.,
   *Designs* 9(2):50, 2025) — a latency, not a lag, but the same order of response time.

@@ -1,6 +1,6 @@
 """DQCT scenarios: seeded corridor-map generators, fixed test sets, geodesic fields.
 
-Three scenarios (DESIGN.md §4): ``"left"`` and ``"right"`` turns and the ``"forward"``
+Three scenarios (docs/design.md §4.7): ``"left"`` and ``"right"`` turns and the ``"forward"``
 bottleneck. Each instance is a :class:`Layout` (walls, start, goal, widths, generator
 parameters, a solvability tag and a geodesic distance grid); :func:`stack` turns a list
 of layouts into a :class:`LayoutBatch` of tensors for the batched simulator.

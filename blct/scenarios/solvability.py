@@ -1,6 +1,6 @@
 """Geometric solvability pre-check of generated maps.
 
-DESIGN.md asks for each instance to be tagged solvable by an offline planner. Until the
+docs/design.md §4.7 asks for each instance to be tagged solvable by an offline planner. Until the
 planners (A*, RRT*) exist this module supplies a conservative geometric stand-in; **a
 planner-verified tag will replace it when the planners land** (the rule below stays as
 the cheap pre-filter).
