@@ -2,7 +2,7 @@ lower:
   name: qp
   gradient: detached
   backend: native
-  projection_coef: 0.0
+  projection_coef: 0.1
 train:
   total_steps: 800000
   num_envs: 256
@@ -60,6 +60,7 @@ sim:
     tube: 1.0
     brake: false
     lag_rate: true
+    lag_objective: false
   reward:
     time_penalty: 0.02
     progress: 10.0
@@ -100,7 +101,7 @@ device: cpu
 threads: 1
 eval:
   enabled: true
-  gif: false
+  gif: true
   instances: null
   worlds:
   - ideal
