@@ -68,20 +68,25 @@ class PPOConfig:
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int) or value < 1:
                 raise bad(name, "must be a positive integer")
+        def number(value: object) -> bool:  # a bool is not a number here (True == 1)
+            return (not isinstance(value, bool) and isinstance(value, int | float)
+                    and math.isfinite(value))
+
         for name in ("gamma", "gae_lambda"):
-            if not 0.0 <= getattr(self, name) <= 1.0:
+            value = getattr(self, name)
+            if not (number(value) and 0.0 <= value <= 1.0):
                 raise bad(name, "must lie in [0, 1]")
         for name in ("clip_coef", "max_grad_norm", "learning_rate", "adam_eps",
                      "clip_obs", "clip_reward"):
             value = getattr(self, name)
-            if not (isinstance(value, int | float) and math.isfinite(value) and value > 0):
+            if not (number(value) and value > 0):
                 raise bad(name, "must be a positive finite number")
         for name in ("ent_coef", "vf_coef", "projection_coef"):
             value = getattr(self, name)
-            if not (isinstance(value, int | float) and math.isfinite(value) and value >= 0):
+            if not (number(value) and value >= 0):
                 raise bad(name, "must be a non-negative finite number")
         if self.target_kl is not None and not (
-            isinstance(self.target_kl, int | float) and self.target_kl > 0
+            number(self.target_kl) and self.target_kl > 0
         ):
             raise bad("target_kl", "must be None or a positive number")
         for name in ("clip_vloss", "anneal_lr", "norm_obs", "norm_reward", "norm_adv"):
