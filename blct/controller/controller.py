@@ -45,6 +45,10 @@ The compiled kernels are :mod:`blct.controller.kernels`, the maps' arrays
 :mod:`blct.controller.maps`, the checkpoint's actor :mod:`blct.controller.actor`, the ONNX
 export :mod:`blct.controller.onnx_export`, the evaluation glue
 :mod:`blct.controller.evaluation`.
+
+Why one module of over 400 lines: :class:`Controller` is one object (its parameter
+vectors, buffers and the validation of its inputs belong to the one decision they feed);
+everything that is not the decision itself already lives in the modules above.
 """
 
 from __future__ import annotations
