@@ -153,7 +153,7 @@ def _row_norm(g, n):
     big = 0.0
     for i in range(n):
         big = max(big, abs(g[i]))
-    if not big > 0.0:
+    if not big > 0.0 or big == math.inf:
         return big
     acc = 0.0
     for i in range(n):
@@ -420,15 +420,17 @@ def _solve_range(lo, hi, Q, q, G, h, feas_tol, cert_tol, max_steps, z_out, lam_o
                 zmax = max(zmax, abs(z[i]))
             zs = -1.0  # the exact scale of z, computed when needed
             dscale = max(qmax, Qmax * zmax)
+            nonfinite = 0.0  # stays 0 unless a residual term is NaN or inf (0·inf = NaN)
             for i in range(n):
                 acc = qb[i]
                 for e in range(n):
                     acc += Qb[i, e] * z[e]
                 for a in range(k):
                     acc += Gb[act[a], i] * lam[act[a]]
-                if not math.isfinite(acc):
-                    status = UNCERTIFIED
+                nonfinite += acc * 0.0
                 res_d = max(res_d, abs(acc))
+            if nonfinite != 0.0:
+                status = UNCERTIFIED
             if status == CERTIFIED and not res_d <= cert_tol * dscale:
                 zs = _zscale(qmax, Qmax, zmax, Gb, hb, m, n)
                 dscale = max(dscale, Qmax * zs)
@@ -449,9 +451,8 @@ def _solve_range(lo, hi, Q, q, G, h, feas_tol, cert_tol, max_steps, z_out, lam_o
                 acc = -hb[j]
                 for i in range(n):
                     acc += Gb[j, i] * z[i]
-                if not math.isfinite(acc):
-                    status = UNCERTIFIED
-                elif acc > 0.0:
+                nonfinite += acc * 0.0
+                if acc > 0.0:
                     res_p = max(res_p, acc / _row_norm(Gb[j], n))  # a zero row: inf
                 worst = max(worst, acc - cert_tol * abs(hb[j]))
             for a in range(k):
@@ -460,6 +461,8 @@ def _solve_range(lo, hi, Q, q, G, h, feas_tol, cert_tol, max_steps, z_out, lam_o
                 for i in range(n):
                     acc -= Gb[ja, i] * z[i]
                 worst = max(worst, acc - cert_tol * abs(hb[ja]))
+            if nonfinite != 0.0:
+                status = UNCERTIFIED
             if worst > 0.0 and status == CERTIFIED:
                 if zs < 0.0:
                     zs = _zscale(qmax, Qmax, zmax, Gb, hb, m, n)

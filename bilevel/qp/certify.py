@@ -39,7 +39,9 @@ def certify(qp: QP, z: Tensor, lam: Tensor, nu: Tensor | None, violated: Tensor,
 def _certify(qp: QP, z: Tensor, lam: Tensor, nu: Tensor | None, violated: Tensor,
              tol: float, zscale: Tensor | float = 1.0) -> tuple[Tensor, Tensor | None]:
     """:func:`certify`, and where the compiled kernel ran (CPU, float64, no equality
-    rows) also the residuals QPInfo reports, (B, 2); else None."""
+    rows) also the residuals QPInfo reports and the worst row violation relative to the
+    row's own terms, (B, 3) (see :func:`bilevel.qp.certify_kernels.certify_batch`); else
+    None."""
     from bilevel.qp import kernels
 
     Q, q, G, h, A, b = qp.Q, qp.q, qp.G, qp.h, qp.A, qp.b
@@ -49,7 +51,7 @@ def _certify(qp: QP, z: Tensor, lam: Tensor, nu: Tensor | None, violated: Tensor
         from bilevel.qp import active_set
 
         B = z.shape[0]
-        ok_np, res_np = np.empty(B, dtype=np.bool_), np.empty((B, 2))
+        ok_np, res_np = np.empty(B, dtype=np.bool_), np.empty((B, 3))
         Qn = _numpy(Q[:1]) if B > 1 and Q.stride(0) == 0 else _numpy(Q)
         active_set.certify_batch(Qn, _numpy(q), _numpy(G), _numpy(h), _numpy(z), _numpy(lam),
                                  violated.numpy(), tol, _numpy(zs), ok_np, res_np)
@@ -85,10 +87,12 @@ def _certify(qp: QP, z: Tensor, lam: Tensor, nu: Tensor | None, violated: Tensor
 
 def _row_norm(x: Tensor) -> Tensor:
     """‖x‖₂ over the last dim without overflow (rows beyond 1e154 square to inf): the
-    largest |entry| times the norm of the row divided by it."""
+    largest |entry| times the norm of the row divided by it (inf for a row holding an inf,
+    NaN for one holding a NaN)."""
     big = x.abs().amax(-1, keepdim=True)
     safe = torch.where(big > 0, big, torch.ones_like(big))
-    return torch.linalg.vector_norm(x / safe, dim=-1) * big.squeeze(-1)
+    norm = torch.linalg.vector_norm(x / safe, dim=-1) * big.squeeze(-1)
+    return torch.where(torch.isinf(big.squeeze(-1)), big.squeeze(-1), norm)  # an inf: inf
 
 
 def residuals(qp: QP, z: Tensor, lam: Tensor, nu: Tensor | None) -> tuple[Tensor, Tensor]:

@@ -87,7 +87,7 @@ def _max_nan(a, b):
 def _row_norm(g, gmax, n):
     """‖g‖₂ of a row whose largest |entry| is gmax, without overflow (as
     bilevel.qp.certify._row_norm); 0 for a zero row."""
-    if not gmax > 0.0:
+    if not gmax > 0.0 or gmax == math.inf:
         return gmax
     acc = 0.0
     for i in range(n):
@@ -101,8 +101,10 @@ def certify_batch(Q, q, G, h, z, lam, violated, tol, zs, ok_out, res_out):
     """:func:`bilevel.qp.native.certify` for problems without equality rows, compiled (the
     torch version's passes over G cost more than the rest of the interior-point path's
     bookkeeping), plus the residuals QPInfo reports (:func:`bilevel.qp.certify.residuals`):
-    ``res_out[b] = (max_j (g_j·z − h_j)₊ / ‖g_j‖₂ over every row, ‖Qz + q + Gᵀλ‖∞)``,
-    NaN where a term is NaN. Q may be shared (1, n, n).
+    ``res_out[b, :2] = (max_j (g_j·z − h_j)₊ / ‖g_j‖₂ over every row, ‖Qz + q + Gᵀλ‖∞)``,
+    NaN where a term is NaN, and ``res_out[b, 2]``, the worst violation of a row not
+    carried as violated relative to its own terms, ``(g_j·z − h_j)₊ / (Σ|g_ji z_i| + |h_j|)``
+    (what :func:`bilevel.qp.ip_path._refine_feasibility` tests). Q may be shared (1, n, n).
     """
     B = G.shape[0]
     m = G.shape[1]
@@ -138,6 +140,7 @@ def certify_batch(Q, q, G, h, z, lam, violated, tol, zs, ok_out, res_out):
         if not res_d <= tol * dscale:
             ok = False
         res_p = 0.0
+        strict = 0.0
         for j in range(m):
             gap = -hb[j]
             absdot = 0.0
@@ -150,6 +153,8 @@ def certify_batch(Q, q, G, h, z, lam, violated, tol, zs, ok_out, res_out):
                 res_p = _max_nan(res_p, gap / _row_norm(Gb[j], gmax, n))
             if violated[b, j]:
                 continue
+            if gap > 0.0:
+                strict = max(strict, gap / (absdot + abs(hb[j])))
             row = tol * (absdot + abs(hb[j]) + gmax * zs[b])
             if not gap <= row:
                 ok = False
@@ -160,3 +165,4 @@ def certify_batch(Q, q, G, h, z, lam, violated, tol, zs, ok_out, res_out):
         ok_out[b] = ok
         res_out[b, 0] = res_p
         res_out[b, 1] = res_d
+        res_out[b, 2] = strict

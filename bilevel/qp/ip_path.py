@@ -23,7 +23,7 @@ from bilevel.qp.certify import (
 from bilevel.qp.elastic import _elastic, _elastic_kkt
 from bilevel.qp.interior_point import run_interior_point
 from bilevel.qp.polish import _polish
-from bilevel.qp.problem import QP
+from bilevel.qp.problem import QP, _all_finite
 from bilevel.qp.scaling import Scaling
 from bilevel.qp.solution import NativeSolution
 
@@ -73,16 +73,17 @@ def _solve_interior_point(qp: QP, opt: NativeOptions) -> NativeSolution:
         return z, sc.duals(inner.info.duals, sc.s), nu
 
     z, lam, nu = unscaled()
+    # On the original data (the equality rows may have been transformed), with σ as the
+    # scale of z; the compiled version also gives the residuals and each instance's worst
+    # row violation relative to the row's own terms.
+    ok, res = _certify(qp, z, lam, nu, inner.violated, CERTIFY_TOL, sc.zscale)
     if bool(solved.any()):
-        refined = _refine_feasibility(qp, z, solved)
+        refined = _refine_feasibility(qp, z, solved, None if res is None else res[:, 2])
         if refined is not None:
             z = refined
             inner.z = z if sc.identity else z / sc.sigma[:, None]  # σ: a power of two
             inner._factor = None
-    # On the original data (the equality rows may have been transformed), with σ as the
-    # scale of z; the compiled version also gives the residuals.
-    ok, res = _certify(qp, z, lam, nu, inner.violated, CERTIFY_TOL, sc.zscale)
-    if bool(solved.any()):
+            ok, res = _certify(qp, z, lam, nu, inner.violated, CERTIFY_TOL, sc.zscale)
         retry = solved & ~ok
         if bool(retry.any()):
             idx = retry.nonzero().squeeze(-1)
@@ -107,9 +108,10 @@ def _solve_interior_point(qp: QP, opt: NativeOptions) -> NativeSolution:
 
 def _non_finite(qp: QP) -> Tensor | None:
     """(B,) bool: the instances whose data hold a NaN or inf, or None if none does (one
-    reduction per field settles that; the fields are batched to B here)."""
+    reduction per field settles that, :func:`~bilevel.qp.problem._all_finite`; the fields
+    are batched to B here)."""
     fields = [x for x in (qp.Q, qp.q, qp.G, qp.h, qp.A, qp.b) if x is not None]
-    if all(bool(torch.isfinite(x.sum())) for x in fields):
+    if all(_all_finite(x) for x in fields):
         return None
     bad = torch.zeros(qp.G.shape[0], dtype=torch.bool, device=qp.G.device)
     for x in fields:
@@ -160,10 +162,12 @@ REFINE_ROUNDS = 24
 REFINE_TARGET = 1e-12  # the row violation, relative to the row's own terms, it stops at
 
 
-def _refine_feasibility(qp: QP, z: Tensor, candidates: Tensor) -> Tensor | None:
+def _refine_feasibility(qp: QP, z: Tensor, candidates: Tensor, strict: Tensor | None = None
+                        ) -> Tensor | None:
     """Solved points (``candidates``, (B,) bool) moved onto their tight rows where they
     violate a row by more than :data:`CERTIFY_TOL` of that row's own terms
-    ``Σ_i |g_ji z_i| + |h_j|``; None if no point needs it.
+    ``Σ_i |g_ji z_i| + |h_j|``; None if no point needs it. ``strict``: that worst relative
+    violation per instance where the compiled certificate computed it already.
 
     Why: the certificate allows each row ``CERTIFY_TOL · ‖g_j‖∞ · zscale`` besides its own
     terms (so that a point at z ≈ 0 is judged by the problem's scale, not by rounding
@@ -207,7 +211,7 @@ def _refine_feasibility(qp: QP, z: Tensor, candidates: Tensor) -> Tensor | None:
         dist = torch.where(over, gap / norm, 0.0).amax(-1)
         return ratio, dist, tight
 
-    ratio, _, _ = measure(z, G, h, A, b)
+    ratio = measure(z, G, h, A, b)[0] if strict is None else strict
     todo = candidates & (ratio > CERTIFY_TOL)
     if not bool(todo.any()):
         return None
