@@ -131,7 +131,7 @@ def run_policy(method: str, scenario: str, checkpoint: str | Path,
     """Evaluate a learned checkpoint deterministically in ``world`` (a locomotion preset
     name or ``LocomotionParams``; default the ideal world, where Table I runs the planners
     too); returns result, PPO and the params it ran under. The checkpoint's own training
-    world (since 2026-12-20 the randomised ``go1``) is not where Table I compares."""
+    world (by default the randomised ``go1``) is not where Table I compares."""
     ppo, trained, _ = _policy(method, scenario, checkpoint)
     params = world_params(trained, world)
     evaluate(policy_controller(ppo), scenario, params, instances=list(instances[:1]))  # warm-up

@@ -80,7 +80,7 @@ class QPLowerConfig:
     name: str = "qp"
     gradient: str = "detached"
     backend: str = "native"
-    #: 0.1 since 2026-12-22: without it the policy asks for commands ≈ 1 m/s outside the
+    #: without it the policy asks for commands ≈ 1 m/s outside the
     #: limits at every decision and the QP picks the boundary point (action aliasing);
     #: with it BLCT walks better in the MuJoCo walking world (docs/robustness.md)
     projection_coef: float = 0.1

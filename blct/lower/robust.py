@@ -43,22 +43,10 @@ keeps its keys ``G``, ``h``. Rows that do not bind (``G`` = 0, ``h`` = H_CAP) st
 they are. Infeasible instances (a lag state driving into a wall faster than the limits
 can undo) are relaxed and flagged by the QP layer as before.
 
-Measured (left scenario, 400k steps trained under ``locomotion=go1``, seed 0, eval.json
-"robustness", success / collisions; 2-core shared CPU, 2026-12-15):
-
-=====================  ==============  ==============  ==============  ==============
-options                standard/ideal  standard/go1    hard/ideal      hard/go1
-=====================  ==============  ==============  ==============  ==============
-off (today)            100 / 0 %       96.0 / 4.0 %    84.0 / 15.0 %   38.7 / 61.3 %
-predict_lag            100 / 0 %       98.3 / 1.7 %    81.0 / 17.0 %   44.7 / 55.3 %
-tube 1                 95 / 0 %        97.0 / 3.0 %    71.0 / 22.0 %   31.7 / 68.3 %
-predict_lag + tube 1   100 / 0 %       99.3 / 0.7 %    84.0 / 11.0 %   67.0 / 27.3 %
-=====================  ==============  ==============  ==============  ==============
-
-Both are on by default since 2026-12-20 (with training under go1 on a pool with 30 %
-hard-regime maps: standard/go1 100 % on left / right / forward, hard/go1 98 / 93.7 /
-85.7 %; docs/robustness.md). About 1 % of a trained policy's QPs under go1 are infeasible
-(relaxed); the layer's elastic fallback runs on the compiled interior point.
+Both options are on by default; what each does to success and collisions, per world and
+split, is measured in docs/robustness.md ("Robust lower level"). About 1 % of a trained
+policy's QPs under go1 are infeasible (relaxed); the layer's elastic fallback runs on the
+compiled interior point.
 """
 
 from __future__ import annotations
