@@ -4,4 +4,4 @@ name: qp
 gradient: detached   # detached (the paper's BLCT) | straight_through | implicit
 backend: native      # native | cvxpylayers (reference, slow)
 projection_coef: 0.1 # weight of the projection-residual penalty ||z*(mu) - mu||^2 (pulls the
-                     # policy's command into the feasible set; 0 until 2026-12-22, docs/robustness.md)
+                     # policy's command into the feasible set; measured in docs/robustness.md)

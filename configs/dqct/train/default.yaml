@@ -1,5 +1,5 @@
 # PPO on the batched simulator. About 2 min for training and evaluation on a quiet 2-core CPU.
-total_steps: 800000     # 400k until 2026-12-22: forward's hard split 82–98 % over seeds (docs/results.md)
+total_steps: 800000     # why 800k, measured: docs/results.md
 num_envs: 256
 num_steps: 32            # steps per env per rollout
 update_epochs: 5
