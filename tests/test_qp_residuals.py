@@ -25,7 +25,7 @@ import pytest
 import torch
 
 hypothesis = pytest.importorskip("hypothesis")
-from hypothesis import example, given, note  # noqa: E402
+from hypothesis import event, example, given, note  # noqa: E402
 from hypothesis import strategies as st  # noqa: E402
 
 from bilevel import FAILED, QP, RELAXED, SOLVED, QPLayer  # noqa: E402
@@ -146,6 +146,11 @@ def check(c: dict) -> None:
     layer = QPLayer("native", "detached", **CONFIGS[c["config"]])
     z, info = layer(QP(**fields, check_values=False))
     status = info.status.numpy()
+    for code, name in ((SOLVED, "SOLVED"), (RELAXED, "RELAXED"), (FAILED, "FAILED")):
+        if (status == code).any():
+            event(f"a {name} instance")  # (shown with --hypothesis-show-statistics)
+    if broken.any():
+        event("non-finite data")
     assert z.dtype == dtype and set(status.tolist()) <= {SOLVED, RELAXED, FAILED}
     assert bool(torch.isfinite(z).all()), "non-finite z"
     assert (status[broken] == FAILED).all() and float(z[broken].abs().sum()) == 0.0

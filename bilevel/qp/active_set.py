@@ -207,6 +207,7 @@ def _solve_range(lo, hi, Q, q, G, h, feas_tol, cert_tol, max_steps, z_out, lam_o
     in_set = np.zeros(m, dtype=np.bool_)
     gnorm = np.empty(m)
     g1 = np.empty(m)
+    gaps = np.empty(m)  # g_j·z − h_j of the returned point
     lam = np.zeros(m)
     act = np.zeros(n + 1, dtype=np.int64)
     R = np.zeros((n + 1, n + 1))  # chol of the working set's Gram matrix
@@ -452,9 +453,14 @@ def _solve_range(lo, hi, Q, q, G, h, feas_tol, cert_tol, max_steps, z_out, lam_o
                 for i in range(n):
                     acc += Gb[j, i] * z[i]
                 nonfinite += acc * 0.0
-                if acc > 0.0:
-                    res_p = max(res_p, acc / _row_norm(Gb[j], n))  # a zero row: inf
+                gaps[j] = acc
+                res_p = max(res_p, acc)
                 worst = max(worst, acc - cert_tol * abs(hb[j]))
+            if res_p > 0.0:  # as a distance (a pass of its own keeps the loop above lean)
+                res_p = 0.0
+                for j in range(m):
+                    if gaps[j] > 0.0:
+                        res_p = max(res_p, gaps[j] / _row_norm(Gb[j], n))  # zero row: inf
             for a in range(k):
                 ja = act[a]
                 acc = hb[ja]
