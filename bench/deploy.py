@@ -59,7 +59,7 @@ from blct.checkpoint import load_checkpoint  # noqa: E402
 from blct.config import sim_params  # noqa: E402
 from blct.controller import CERTIFIED, Controller  # noqa: E402
 from blct.experiments.build import evaluation_ppo  # noqa: E402
-from blct.experiments.run_config import RunConfig  # noqa: E402
+from blct.run_config import RunConfig  # noqa: E402
 from blct.sim.simulator import DQCTSim  # noqa: E402
 from tests.controller_cases import GO1_ROBUST, IDEAL, make_checkpoint, training_path  # noqa: E402
 

@@ -8,9 +8,23 @@ from __future__ import annotations
 
 import os
 from collections.abc import Callable
-from typing import TYPE_CHECKING, Any, TypeVar
+from typing import TYPE_CHECKING, Any, Literal, TypeVar
 
 _F = TypeVar("_F", bound=Callable[..., Any])
+
+# The one kernel switch of both packages (``NativeOptions.kernel``, the simulator's, the
+# rows' and the geometry's ``kernel=``): "auto" runs the compiled kernel where it applies
+# (numba importable, CPU tensors, no gradient), "torch" forces torch, "numba" requires the
+# kernel (an error where it cannot run).
+Kernel = Literal["auto", "torch", "numba"]
+KERNELS: tuple[str, ...] = ("auto", "torch", "numba")
+
+
+def check_kernel(kernel: object, where: str = "kernel") -> None:
+    """Raise ValueError unless ``kernel`` is one of :data:`KERNELS` (a bool, the old
+    ``compiled=`` spelling, included)."""
+    if not isinstance(kernel, str) or kernel not in KERNELS:
+        raise ValueError(f"{where} must be auto|torch|numba, not {kernel!r}")
 
 if TYPE_CHECKING:
     # For the type checker a kernel keeps its Python signature (numba's Dispatcher type

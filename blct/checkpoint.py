@@ -96,7 +96,7 @@ def _tensors(tree: Any, where: str = "") -> list[tuple[str, torch.Tensor]]:
 
 def restore(ppo: PPO, blob: dict[str, Any], cfg: Any) -> None:
     """Load a checkpoint into ``ppo`` built for run config ``cfg`` (a
-    ``blct.experiments.run_config.RunConfig``); mismatched architecture gives a clear
+    ``blct.run_config.RunConfig``); mismatched architecture gives a clear
     error."""
     saved = blob["config"]
     if list(saved["train"]["hidden"]) != list(cfg.train.hidden):

@@ -33,7 +33,7 @@ from omegaconf import DictConfig, OmegaConf
 
 from blct.checkpoint import CheckpointError
 from blct.experiments.job import run_job, unknown_command_line_keys
-from blct.experiments.run_config import ConfigError
+from blct.run_config import ConfigError
 
 
 @hydra.main(version_base=None, config_path="pkg://blct.conf", config_name="dqct")

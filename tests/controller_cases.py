@@ -16,7 +16,7 @@ from blct import scenarios
 from blct.checkpoint import load_checkpoint, save_checkpoint
 from blct.experiments.build import build_policy, evaluation_ppo, make_eval_sim, ppo_config
 from blct.experiments.job import compose
-from blct.experiments.run_config import RunConfig
+from blct.run_config import RunConfig
 from blct.sim.simulator import DQCTSim
 
 # Every world spelled out in full (the configuration's defaults may change)

@@ -3,7 +3,7 @@ draws overrides for the composed configuration's keys — values of the right ty
 key's default, under any choice of the config groups) and of the wrong one (a string for
 a number, a number for a flag, a scalar for a list, NaN and inf for a float, a list for a
 scalar, a name that is not a choice) — and checks that every invalid one is refused as the
-script refuses (exit 2: :class:`~blct.experiments.run_config.ConfigError` or the unknown-key
+script refuses (exit 2: :class:`~blct.run_config.ConfigError` or the unknown-key
 check), naming the key, and that every valid one composes and validates, with nothing
 written. In-process: the functions the script calls (``unknown_command_line_keys``,
 ``compose``, ``prepare``), in that order; two real runs of the script check the exit status
@@ -30,8 +30,8 @@ from hypothesis import strategies as st  # noqa: E402
 
 from blct import scenarios  # noqa: E402
 from blct.experiments.job import compose, prepare, unknown_command_line_keys  # noqa: E402
-from blct.experiments.run_config import ConfigError  # noqa: E402
 from blct.model.locomotion import PRESETS  # noqa: E402
+from blct.run_config import ConfigError  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 #: Keys left out of the draw: paths (checked when read: a missing checkpoint is exit 1,

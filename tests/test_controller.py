@@ -16,7 +16,7 @@ from blct import scenarios
 from blct.controller.controller import CERTIFIED, SOLVER, STOPPED, Controller
 from blct.controller.errors import ControllerError
 from blct.controller.maps import layout_from_walls
-from blct.experiments.run_config import RunConfig
+from blct.run_config import RunConfig
 from tests.controller_cases import GO1_PLAIN, GO1_ROBUST, IDEAL, make_checkpoint, training_path
 
 TOL = 1e-6

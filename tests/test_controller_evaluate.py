@@ -16,7 +16,7 @@ from blct.controller.evaluation import EvaluateController, evaluate_controller
 from blct.experiments import compare
 from blct.experiments.build import evaluation_ppo
 from blct.experiments.evaluate import evaluate, policy_controller
-from blct.experiments.run_config import RunConfig
+from blct.run_config import RunConfig
 from tests.controller_cases import GO1_ROBUST, make_checkpoint
 
 

@@ -12,7 +12,7 @@ import pytest
 import yaml
 
 from blct.experiments.job import compose, run_job
-from blct.experiments.run_config import ConfigError
+from blct.run_config import ConfigError
 
 LEFT = ["+scenario=left", "train=smoke", "scenario.pool_size=2"]
 EVAL = ["mode=eval", "eval.gif=false", "eval.instances=1", "eval.worlds=[]"]

@@ -20,9 +20,9 @@ import yaml
 from blct import scenarios
 from blct.config import SimParams
 from blct.experiments.job import compose
-from blct.experiments.run_config import ConfigError, validate
 from blct.model.kinematics import integrate, payload_frame_velocities, payload_twist_from_robots
 from blct.model.locomotion import N_STEP_PARAMS, PRESETS, STEP_PARAMS, LocomotionParams, preset
+from blct.run_config import ConfigError, validate
 from blct.sim.base import LOCOMOTION_FIELDS
 from blct.sim.simulator import DQCTSim
 
@@ -33,10 +33,10 @@ L = SimParams().team.link_length
 FAR = (100.0, 100.0, 0.0, 0.0, 0.0)  # headings along the payload: own frame = payload frame
 
 
-def _sim(loco: LocomotionParams, n: int, seed: int = 0, compiled: bool | None = False,
+def _sim(loco: LocomotionParams, n: int, seed: int = 0, kernel: str = "torch",
          **kw) -> DQCTSim:
     params = SimParams(locomotion=loco, time_limit=1000.0, **kw)
-    sim = DQCTSim(POOL, n, params, seed=seed, dtype=torch.float64, compiled=compiled)
+    sim = DQCTSim(POOL, n, params, seed=seed, dtype=torch.float64, kernel=kernel)
     sim.reset(seed=seed)
     return sim
 
@@ -182,8 +182,8 @@ def test_from_dict_builds_tuples_and_refuses_unknown_keys():
 
 
 # ---------------------------------------------------------------------- ideal
-@pytest.mark.parametrize("compiled", [False, None])
-def test_ideal_executes_the_saturated_command_exactly_and_draws_nothing(compiled):
+@pytest.mark.parametrize("kernel", ["torch", "auto"])
+def test_ideal_executes_the_saturated_command_exactly_and_draws_nothing(kernel):
     """Ideal: every step is the exact SE(2) integration of the saturated command, the
     generator is never drawn from (fixed instances), and an inactive model with its
     non-magnitude knobs set changes nothing, bit for bit."""
@@ -192,7 +192,7 @@ def test_ideal_executes_the_saturated_command_exactly_and_draws_nothing(compiled
                                                       sway_freq=2.0)):
         assert not loco.active
         params = SimParams(locomotion=loco, time_limit=2.0)
-        sim = DQCTSim(POOL, 16, params, seed=3, dtype=torch.float64, compiled=compiled,
+        sim = DQCTSim(POOL, 16, params, seed=3, dtype=torch.float64, kernel=kernel,
                       fixed_assignment=True)
         sim.reset(seed=3)
         gen = sim.generator.get_state()
@@ -203,7 +203,7 @@ def test_ideal_executes_the_saturated_command_exactly_and_draws_nothing(compiled
             expect = integrate(sim._wrapped(), sim.saturate(a), DT)
             o, r, term, trunc, ctx, info = sim.step(a)
             reached = info.get("final_state", sim.state)
-            assert torch.equal(reached, expect) if compiled is False else torch.allclose(
+            assert torch.equal(reached, expect) if kernel == "torch" else torch.allclose(
                 reached, expect, rtol=0, atol=1e-12)
             out += [o, r, ctx["G"], sim.state.clone(), sim.robot_velocity()]
         assert torch.equal(sim.generator.get_state(), gen)
@@ -347,7 +347,7 @@ def test_randomisation_stays_in_range_and_follows_the_seed():
 
 def test_a_new_episode_draws_new_parameters():
     params = SimParams(locomotion=preset("go1"), time_limit=0.3)
-    sim = DQCTSim(POOL, 4, params, seed=0, dtype=torch.float64, compiled=False)
+    sim = DQCTSim(POOL, 4, params, seed=0, dtype=torch.float64, kernel="torch")
     sim.reset(seed=0)
     first = sim.loco_params.clone()
     z = torch.zeros(4, 5, dtype=torch.float64)
@@ -364,7 +364,7 @@ def test_the_link_stays_rigid_and_the_twist_is_the_fit_of_the_robots():
     the headings by their yaw rates, and the link keeps its length."""
     p = LocomotionParams(tau=(0.3, 0.4, 0.2), accel_max=(1.5, 3.0), drift=(0.05,) * 3,
                          drift_tau=1.0, bias=(0.03,) * 3, yaw_scale_error=0.05, randomize=0.3)
-    sim = _sim(p, 32, seed=3, compiled=False)
+    sim = _sim(p, 32, seed=3, kernel="torch")
     g = torch.Generator().manual_seed(0)
     worst = 0.0
     for _ in range(100):
@@ -381,9 +381,9 @@ def test_the_link_stays_rigid_and_the_twist_is_the_fit_of_the_robots():
     assert worst <= 1e-9
 
 
-@pytest.mark.parametrize("compiled", [False, None])
-def test_state_dict_round_trip_continues_identically(compiled):
-    sim = _sim(preset("go1_rough"), 8, seed=1, compiled=compiled)
+@pytest.mark.parametrize("kernel", ["torch", "auto"])
+def test_state_dict_round_trip_continues_identically(kernel):
+    sim = _sim(preset("go1_rough"), 8, seed=1, kernel=kernel)
     g = torch.Generator().manual_seed(3)
     actions = [torch.randn(8, 5, generator=g, dtype=torch.float64) * sim.action_scale
                for _ in range(20)]

@@ -14,7 +14,7 @@ import torch
 from blct.controller.actor import read_checkpoint
 from blct.controller.controller import CERTIFIED, Controller
 from blct.controller.onnx_export import export_onnx, onnx_session
-from blct.experiments.run_config import RunConfig
+from blct.run_config import RunConfig
 from tests.controller_cases import GO1_ROBUST, make_checkpoint, training_path
 
 

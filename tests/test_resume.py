@@ -13,7 +13,7 @@ import yaml
 
 from blct.checkpoint import CheckpointError
 from blct.experiments.job import compose, prepare, run_job, write_config
-from blct.experiments.run_config import ConfigError, RunConfig, overridden_keys, resume_config
+from blct.run_config import ConfigError, RunConfig, overridden_keys, resume_config
 
 LEFT = ["+scenario=left", "train=smoke", "scenario.pool_size=4"]
 

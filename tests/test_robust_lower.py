@@ -176,8 +176,8 @@ def test_predicted_lag_is_safer_in_a_go1_rollout():
 def test_simulator_context_carries_the_adjustment():
     p = _params(preset("go1"), predict_lag=True, tube=1.0)
     pool = scenarios.stack(scenarios.training_pool("left", 4))
-    for compiled in (False, True):
-        sim = DQCTSim(pool, 8, p, seed=1, compiled=compiled, dtype=torch.float64)
+    for kernel in ("torch", "numba"):
+        sim = DQCTSim(pool, 8, p, seed=1, kernel=kernel, dtype=torch.float64)
         sim.reset(seed=1)
         g = torch.Generator().manual_seed(1)
         for _ in range(5):

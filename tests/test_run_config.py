@@ -15,7 +15,8 @@ import yaml
 from bilevel.rl.config import PPOConfig
 from blct.config import SimParams
 from blct.experiments.job import compose, run_job
-from blct.experiments.run_config import (
+from blct.experiments.run_eval import json_safe, write_json
+from blct.run_config import (
     LOWER_CONFIGS,
     PPO_TRAIN_FIELDS,
     ConfigError,
@@ -25,7 +26,6 @@ from blct.experiments.run_config import (
     resolve_device,
     validate,
 )
-from blct.experiments.run_eval import json_safe, write_json
 
 CONF = Path(__file__).resolve().parent.parent / "configs" / "dqct"
 BASE = ["+scenario=left", "train=smoke"]

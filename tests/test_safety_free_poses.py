@@ -409,7 +409,7 @@ def test_integration_error_bound_holds_for_every_vertex_pair():
     assert float(err.max()) > 0.3 * eps  # the neglected term is real, and of that size
 
     # Each row near a wall is one of those pairs: its distance and its rate n·v_p(z).
-    G, _, d = collision_rows(state, walls, mask, PARAMS, compiled=False)
+    G, _, d = collision_rows(state, walls, mask, PARAMS, kernel="torch")
     row_rate = -(G @ z[:, :, None])  # (N, R, 1)
     d0, rate = d0.flatten(1)[:, None], rate.flatten(1)[:, None]  # every body's pairs
     match = ((d[..., None] - d0).abs() <= 1e-9) & ((row_rate - rate).abs() <= 1e-5)
@@ -418,8 +418,8 @@ def test_integration_error_bound_holds_for_every_vertex_pair():
     assert float(PARAMS.lower.alpha * PARAMS.lower.d_safe) > eps  # see barrier_rhs
 
 
-@pytest.mark.parametrize("compiled", [False, True])
-def test_a_long_edge_beside_a_short_face_gets_both_wall_corners(compiled):
+@pytest.mark.parametrize("kernel", ["torch", "numba"])
+def test_a_long_edge_beside_a_short_face_gets_both_wall_corners(kernel):
     """The bug: the payload's long edge 5 cm above a block face half its length had a row
     for one block corner only, so a rotation pushed the other corner into the edge."""
     team = PARAMS.team
@@ -428,7 +428,7 @@ def test_a_long_edge_beside_a_short_face_gets_both_wall_corners(compiled):
     mask = torch.ones(1, 2, dtype=torch.bool)
     y = 0.05 + 0.5 * team.payload_width
     state = torch.tensor([[0.03, y, 0.0, math.pi / 2, math.pi / 2]], dtype=torch.float64)
-    G, h, d = collision_rows(state, walls, mask, PARAMS, compiled=compiled)
+    G, h, d = collision_rows(state, walls, mask, PARAMS, kernel=kernel)
     corner = (d[0] - 0.05).abs() < 1e-12
     assert int(corner.sum()) == 2  # both block corners, at 5 cm from the edge
     assert bool((G[0, corner, 3:] == 0).all())  # payload rows (no robot yaw)
@@ -436,7 +436,7 @@ def test_a_long_edge_beside_a_short_face_gets_both_wall_corners(compiled):
     assert float(spins.min()) < -0.1 and float(spins.max()) > 0.1
     # Turning either way is now limited by the corner it would push into the edge.
     lower, layer = DQCTLowerLevel(PARAMS), QPLayer("native", "detached")
-    ctx = constraint_rows(state, walls, mask, PARAMS, compiled=compiled)
+    ctx = constraint_rows(state, walls, mask, PARAMS, kernel=kernel)
     for sign in (1.0, -1.0):
         z, info = layer(lower(torch.tensor([[0.0, -2.0, 10.0 * sign, 0.0, 0.0]],
                                            dtype=torch.float64), ctx))

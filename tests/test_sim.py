@@ -471,24 +471,24 @@ def test_final_state_is_the_pose_each_episode_ended_in():
     assert collided > 0
 
 
-def _stepped_sim(compiled, context, n=8, params=None):
+def _stepped_sim(kernel, context, n=8, params=None):
     sim = DQCTSim(make_pool("left", "train", 4), n, params or SimParams(), seed=0,
-                  dtype=torch.float64, compiled=compiled, context=context)
+                  dtype=torch.float64, kernel=kernel, context=context)
     first = sim.reset(seed=0)
     return sim, first
 
 
-@pytest.mark.parametrize("compiled", [False, None])
+@pytest.mark.parametrize("kernel", ["torch", "auto"])
 @pytest.mark.parametrize("context,world,robust", [
     ("qp", "ideal", False), ("nls", "ideal", False), ("qp", "go1", False), ("qp", "go1", True)])
-def test_observe_at_equals_what_reset_and_step_return(compiled, context, world, robust):
+def test_observe_at_equals_what_reset_and_step_return(kernel, context, world, robust):
     """Also in a lagged world, and with the robust lower level, whose qp context reads the
     robots' lag states (blct.lower.robust): observe_at takes them, by default the
     simulator's own."""
     params = SimParams(locomotion=preset(world),
                        lower=LowerParams(predict_lag=robust, tube=1.0 if robust else 0.0))
     assert robust_lower.active(params) == robust
-    sim, (obs, ctx) = _stepped_sim(compiled, context, params=params)
+    sim, (obs, ctx) = _stepped_sim(kernel, context, params=params)
 
     def same(got, obs, ctx):
         assert torch.equal(got[0], obs)
@@ -522,10 +522,10 @@ def test_observe_at_equals_what_reset_and_step_return(compiled, context, world, 
     same(got, sim.observe(), sim.context())
 
 
-@pytest.mark.parametrize("compiled", [False, None])
-def test_observe_at_validates_its_inputs(compiled):
+@pytest.mark.parametrize("kernel", ["torch", "auto"])
+def test_observe_at_validates_its_inputs(kernel):
     pool = make_pool("left", "train", 4)
-    sim = DQCTSim(pool, 4, seed=0, compiled=compiled)
+    sim = DQCTSim(pool, 4, seed=0, kernel=kernel)
     pose = pool.start[:2].clone()
     cmd, index = torch.zeros(2, 5), torch.tensor([0, 3])
     with pytest.raises(ValueError, match="needs a reset simulator"):

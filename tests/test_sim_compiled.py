@@ -1,6 +1,6 @@
 """The compiled simulator step (blct.sim.step_kernels) against the batched torch step.
 
-``DQCTSim(compiled=False)`` is the reference (tests/test_sim.py checks its physics and
+``DQCTSim(kernel="torch")`` is the reference (tests/test_sim.py checks its physics and
 geometry); the compiled path must give the same observations, rewards, termination flags,
 final observations and lower-level context, step after step, in every scenario, with
 episodes ending by success, collision and time limit, and with the locomotion models on
@@ -27,7 +27,7 @@ pytestmark = pytest.mark.skipif(not AVAILABLE, reason="numba not importable")
 
 def _pair(scenario: str, dtype: torch.dtype, params: SimParams, n: int = 64):
     pool = scenarios.stack(scenarios.training_pool(scenario, 6))
-    sims = [DQCTSim(pool, n, params, seed=11, dtype=dtype, compiled=c) for c in (False, True)]
+    sims = [DQCTSim(pool, n, params, seed=11, dtype=dtype, kernel=k) for k in ("torch", "numba")]
     outs = [sim.reset(seed=11) for sim in sims]
     return sims, outs
 
@@ -72,7 +72,7 @@ def test_compiled_step_matches_torch(scenario: str, dtype: torch.dtype, tol: flo
         # The context is the compiled constraint_rows of the same state (that kernel is
         # tested against torch, exact ties included, in tests/test_sim_kernels.py).
         walls, mask = fast.walls()
-        expect = constraint_rows(fast.state, walls, mask, fast.params, compiled=True)
+        expect = constraint_rows(fast.state, walls, mask, fast.params, kernel="numba")
         _close(c_f["G"], expect["G"], 1e-12 if dtype == torch.float64 else 1e-6, "context G")
         _close(c_f["h"], expect["h"], 1e-12 if dtype == torch.float64 else 1e-6, "context h")
         fast.load_state_dict(ref.state_dict())  # no drift from rounding between the paths
@@ -136,13 +136,15 @@ def test_subset_observation_and_separate_context() -> None:
     _close(fast.context()["G"], full_ctx["G"], 0.0, "context() vs the fused pass")
 
 
-def test_compiled_flag_is_validated() -> None:
+def test_kernel_switch_is_validated() -> None:
     pool = scenarios.stack(scenarios.training_pool("left", 2))
-    for compiled in (True, None):  # float16 is refused whatever the path (issue 28)
+    for kernel in ("numba", "auto"):  # float16 is refused whatever the path (issue 28)
         with pytest.raises(ValueError, match=r"torch\.float32 or torch\.float64"):
-            DQCTSim(pool, 2, dtype=torch.float16, compiled=compiled)
-    assert DQCTSim(pool, 2, compiled=False)._world is None
+            DQCTSim(pool, 2, dtype=torch.float16, kernel=kernel)
+    assert DQCTSim(pool, 2, kernel="torch")._world is None
     assert DQCTSim(pool, 2)._world is not None
+    with pytest.raises(ValueError, match="kernel must be auto|torch|numba"):
+        DQCTSim(pool, 2, kernel=True)  # type: ignore[arg-type]  # the old compiled= spelling
 
 
 def test_success_at_the_goal_matches() -> None:
@@ -160,15 +162,15 @@ def test_success_at_the_goal_matches() -> None:
     _close(o_f, o_r, 1e-9, "observation after the reset")
 
 
-@pytest.mark.parametrize("compiled", [False, True])
-def test_state_from_a_larger_pool_is_refused_until_reset(compiled: bool) -> None:
+@pytest.mark.parametrize("kernel", ["torch", "numba"])
+def test_state_from_a_larger_pool_is_refused_until_reset(kernel: str) -> None:
     """The kernels index the pool without bounds checks: a restored state whose instance
     indices do not fit this pool must raise, on both paths, and reset() must recover."""
     big = DQCTSim(scenarios.stack(scenarios.training_pool("left", 12)), 8, seed=0)
     big.reset(seed=0)
     big.index[:] = torch.arange(4, 12)
     small = DQCTSim(scenarios.stack(scenarios.training_pool("left", 3)), 8, seed=0,
-                    compiled=compiled)
+                    kernel=kernel)
     small.load_state_dict(big.state_dict())
     with pytest.raises(ValueError, match="out of range for this pool of 3"):
         small.step(torch.zeros(8, 5))

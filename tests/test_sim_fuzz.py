@@ -57,7 +57,8 @@ def _sim(n: int, dtype: torch.dtype, compiled: bool, params: SimParams = PLAIN) 
     records each step's state before an autoreset (``final_state``)."""
     key = (n, dtype, compiled, params)
     if key not in _SIMS:
-        sim = _RecordingSim(_POOL, n, params, seed=0, dtype=dtype, compiled=compiled)
+        sim = _RecordingSim(_POOL, n, params, seed=0, dtype=dtype,
+                             kernel=("numba" if compiled else "torch"))
         sim.reset(seed=0)
         _SIMS[key] = sim
     return _SIMS[key]
@@ -537,7 +538,8 @@ def test_nls_context_is_finite_for_any_valid_state(data, dtype, compiled):
     paths) from any valid state, and after a step with any command."""
     key = (4, dtype, compiled, "nls")
     if key not in _SIMS:
-        _SIMS[key] = DQCTSim(_POOL, 4, PLAIN, dtype=dtype, compiled=compiled, context="nls")
+        _SIMS[key] = DQCTSim(_POOL, 4, PLAIN, dtype=dtype,
+                               kernel=("numba" if compiled else "torch"), context="nls")
         _SIMS[key].reset(seed=0)
     sim = _SIMS[key]
     sim.load_state_dict(data.draw(states(4, dtype)))

@@ -36,7 +36,8 @@ def pool():
 
 
 def _sim(pool, compiled, n=N, dtype=torch.float32, params=None, seed=0):
-    sim = DQCTSim(pool, n, params or SimParams(), seed=seed, dtype=dtype, compiled=compiled)
+    sim = DQCTSim(pool, n, params or SimParams(), seed=seed, dtype=dtype,
+                  kernel=("numba" if compiled else "torch"))
     assert (sim._world is not None) == compiled
     return sim
 
@@ -105,7 +106,7 @@ def test_far_out_of_range_index_does_not_crash_the_process():
         import torch
         from blct import scenarios
         from blct.sim.simulator import DQCTSim
-        s = DQCTSim(scenarios.stack(scenarios.training_pool("left", 3)), 3, compiled=True)
+        s = DQCTSim(scenarios.stack(scenarios.training_pool("left", 3)), 3, kernel="numba")
         s.reset(seed=0)
         s.step(torch.zeros(3, 5))
         s.index[0] = 10_000
@@ -235,7 +236,7 @@ def test_every_field_of_a_restored_state_is_validated(pool, compiled, dtype):
 def test_state_dict_is_a_copy(pool):
     """It returned the live tensors: steps, returns and path lengths are updated in place,
     so a saved state silently moved on with the simulator."""
-    sim = _stepped(pool, compiled=False, params=SimParams(time_limit=0.3))
+    sim = _stepped(pool, False, params=SimParams(time_limit=0.3))
     saved = sim.state_dict()
     copy = {k: v.clone() for k, v in saved.items()}
     for _ in range(4):  # past the time limit: autoresets write index and state in place

@@ -82,8 +82,8 @@ def test_collision_rows_match_the_torch_builder(scenario, dtype):
     for state, walls, mask in states:
         # The kernel computes in float64 whatever the input; the reference does too, so
         # float32 near-ties (which wall is second nearest) are decided the same way.
-        ref = collision_rows(state.double(), walls.double(), mask, sim.params, compiled=False)
-        got = collision_rows(state, walls, mask, sim.params, compiled=True)
+        ref = collision_rows(state.double(), walls.double(), mask, sim.params, kernel="torch")
+        got = collision_rows(state, walls, mask, sim.params, kernel="numba")
         for a, r in zip(got, ref):
             assert a.shape == r.shape and a.dtype == dtype
         ref = tuple(x.to(dtype) for x in ref)
@@ -100,13 +100,13 @@ def test_full_context_matches_the_torch_builder(scenario):
     sim, states = _states(scenario, torch.float64, steps=12)
     K = sim.params.lower.walls_per_body
     for state, walls, mask in states:
-        ref = constraint_rows(state, walls, mask, sim.params, compiled=False)
-        got = constraint_rows(state, walls, mask, sim.params, compiled=True)
+        ref = constraint_rows(state, walls, mask, sim.params, kernel="torch")
+        got = constraint_rows(state, walls, mask, sim.params, kernel="numba")
         assert got["G"].shape == ref["G"].shape and got["h"].shape == ref["h"].shape
         torch.testing.assert_close(got["G"][:, :14], ref["G"][:, :14], atol=1e-12, rtol=0)
         torch.testing.assert_close(got["h"][:, :14], ref["h"][:, :14], atol=0, rtol=0)
         # barrier rows: compare as in the collision-row test (tied witnesses may swap)
-        d = collision_rows(state, walls, mask, sim.params, compiled=False)[2]
+        d = collision_rows(state, walls, mask, sim.params, kernel="torch")[2]
         a = _row_key(got["G"][:, 14:], got["h"][:, 14:], d)
         r = _row_key(ref["G"][:, 14:], ref["h"][:, 14:], d)
         assert float(_matched_error(a, r, state.shape[0], K).max()) <= 1e-9
@@ -126,8 +126,8 @@ def test_rays_match_the_torch_caster(scenario, dtype):
         dirs = torch.stack([torch.cos(angle), torch.sin(angle)], -1)
         r = sim.params.ray_range
         ref = cast_rays(origin.double(), dirs.double(), walls.double(), mask, r,
-                        compiled=False).to(dtype)
-        got = cast_rays(origin, dirs, walls, mask, r, compiled=True)
+                        kernel="torch").to(dtype)
+        got = cast_rays(origin, dirs, walls, mask, r, kernel="numba")
         assert got.dtype == ref.dtype
         assert float((got - ref).abs().max()) <= tol * r
         hits += int((ref < r).sum())
@@ -140,7 +140,7 @@ def test_box_fixed_rays_match_torch():
         bodies = team_boxes(state, sim.params.team)
         args = (bodies, sim.ray_dirs[:, 0], sim.ray_dirs[:, 1], walls, mask,
                 sim.params.ray_range)
-        ref, got = box_rays(*args, compiled=False), box_rays(*args, compiled=True)
+        ref, got = box_rays(*args, kernel="torch"), box_rays(*args, kernel="numba")
         assert float((got - ref).abs().max()) <= 1e-10
 
 
@@ -152,8 +152,8 @@ def test_rays_edge_cases_axis_parallel_inside_and_masked():
                            dtype=torch.float64)
     dirs = torch.tensor([[[1.0, 0.0], [1.0, 0.0], [1.0, 0.0], [1.0, 0.0], [1.0, 0.0]]],
                         dtype=torch.float64)
-    ref = cast_rays(origins, dirs, walls, mask, 10.0, compiled=False)
-    got = cast_rays(origins, dirs, walls, mask, 10.0, compiled=True)
+    ref = cast_rays(origins, dirs, walls, mask, 10.0, kernel="torch")
+    got = cast_rays(origins, dirs, walls, mask, 10.0, kernel="numba")
     assert torch.equal(got, ref)
     # Hit at 2, inside → 0, grazing the edge → 2, parallel above → miss, masked → miss.
     assert got.tolist() == [[2.0, 0.0, 2.0, 10.0, 10.0]]
@@ -170,18 +170,21 @@ def test_overlap_kernel_matches_sat():
                        torch.rand(B, W, 1, generator=g) * 6.3,
                        torch.rand(B, W, 2, generator=g) * 1.0 + 0.05], -1).double()
     mask = torch.rand(B, W, generator=g) < 0.7
-    ref = any_overlap(bodies, walls, mask, compiled=False)
-    got = any_overlap(bodies, walls, mask, compiled=True)
+    ref = any_overlap(bodies, walls, mask, kernel="torch")
+    got = any_overlap(bodies, walls, mask, kernel="numba")
     assert torch.equal(got, ref)
     assert 0.2 < float(ref.double().mean()) < 0.9
 
 
-def test_compiled_flag_is_validated():
+def test_kernel_switch_is_validated():
     state = torch.zeros(2, 5, dtype=torch.float64, requires_grad=True)
     walls = torch.zeros(2, 1, 5, dtype=torch.float64)
     mask = torch.ones(2, 1, dtype=torch.bool)
-    with pytest.raises(ValueError, match="compiled=True"):
-        collision_rows(state, walls, mask, SimParams(), compiled=True)
+    with pytest.raises(ValueError, match='kernel="numba" needs numba'):
+        collision_rows(state, walls, mask, SimParams(), kernel="numba")
+    for bad in (True, None, "compiled"):  # the old compiled= values are named, not guessed
+        with pytest.raises(ValueError, match="kernel must be auto|torch|numba"):
+            collision_rows(state.detach(), walls, mask, SimParams(), kernel=bad)
     # Gradients flow through the torch path that auto-selection picks instead.
     walls = torch.tensor([[[0.0, 1.0, 0.0, 2.0, 0.1]]] * 2, dtype=torch.float64)
     G, h, d = collision_rows(state, walls, mask, SimParams())

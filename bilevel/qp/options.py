@@ -7,6 +7,8 @@ from dataclasses import dataclass
 
 import torch
 
+from bilevel._numba import Kernel, check_kernel
+
 
 @dataclass(frozen=True)
 class NativeOptions:
@@ -18,7 +20,7 @@ class NativeOptions:
     polish: bool = True
     regularization: float | None = None  # δ of the KKT regularisation (relative)
     refine_steps: int = 1
-    kernel: str = "auto"  # "auto" (compiled code on CPU when possible) | "torch" | "numba"
+    kernel: Kernel = "auto"  # "auto" (compiled code on CPU when possible) | "torch" | "numba"
     # "auto": the compiled dual active-set method where it applies (CPU, no equality rows,
     # kernel != "torch"), with the interior point for what it cannot certify;
     # "interior_point": always the interior point (+ polish, elastic fallback).
@@ -26,8 +28,7 @@ class NativeOptions:
     active_set_tol: float = 1e-10  # relative row violation the active-set method accepts
 
     def __post_init__(self) -> None:
-        if self.kernel not in ("auto", "torch", "numba"):
-            raise ValueError(f"NativeOptions.kernel must be auto|torch|numba, not {self.kernel!r}")
+        check_kernel(self.kernel, "NativeOptions.kernel")
         if self.method not in ("auto", "interior_point"):
             raise ValueError(
                 f"NativeOptions.method must be auto|interior_point, not {self.method!r}")

@@ -62,7 +62,7 @@ import torch
 
 from bilevel.qp.certify import CERTIFY_TOL
 from bilevel.qp.options import NativeOptions
-from blct.config import SimParams, sim_params, world_params
+from blct.config import SimParams, world_params
 from blct.controller.actor import Actor, read_checkpoint
 from blct.controller.errors import ControllerError
 from blct.controller.kernels import (
@@ -101,6 +101,7 @@ from blct.controller.onnx_export import export_onnx, onnx_session
 from blct.lower import robust as robust_lower
 from blct.lower.modes import lower_context, policy_gradient
 from blct.lower.qp import check_reach, objective_matrix
+from blct.run_config import ConfigError, RunConfig
 from blct.sim import observation as obs_layout
 
 BACKENDS = ("numpy", "onnx", "torch")
@@ -121,7 +122,7 @@ class Controller:
 
     def __init__(self, params: SimParams, actor: Actor, obs_rms: dict[str, Any] | None,
                  clip_obs: float, mode: str, backend: str = "numpy", fallback: str = "stop",
-                 config: dict[str, Any] | None = None) -> None:
+                 config: RunConfig | None = None) -> None:
         if backend not in BACKENDS:
             raise ValueError(f"unknown backend {backend!r}; choose one of {BACKENDS}")
         if fallback not in FALLBACKS:
@@ -129,7 +130,7 @@ class Controller:
         check_reach(params)
         _check_lower_supported(params)
         self.params, self.actor, self.mode = params, actor, mode
-        self.backend, self.fallback, self.config = backend, fallback, config or {}
+        self.backend, self.fallback, self.config = backend, fallback, config
         self.uses_qp = mode != "none"
         sizes = actor.sizes
         self.obs_dim = obs_layout.obs_dim(params.payload_rays + 2 * params.robot_rays)
@@ -204,18 +205,27 @@ class Controller:
         locomotion preset name or ``LocomotionParams``) replaces the stored world, so the
         robust lower level predicts that world's lag
         (:func:`blct.config.world_params`); the policy is unchanged."""
-        cfg, actor, obs_rms = read_checkpoint(run_or_checkpoint)
-        if lower_context(cfg["lower"]) != "qp":
-            raise ControllerError(f"{run_or_checkpoint}: lower={cfg['lower']['name']} (the "
+        stored, actor, obs_rms = read_checkpoint(run_or_checkpoint)
+        stored_lower = stored.get("lower")
+        # named before the schema check: no NLS configuration is usable here
+        if isinstance(stored_lower, dict) and stored_lower.get("name") == "nls":
+            raise ControllerError(f"{run_or_checkpoint}: lower=nls (the NLS lower level) has "
+                                  "no compiled controller; use blct.experiments.evaluate "
+                                  "with the PPO policy")
+        try:  # the controller runs on this machine's CPU whatever device trained the run
+            cfg = RunConfig.from_dict({**stored, "device": "cpu"})
+        except ConfigError as exc:
+            raise ControllerError(f"{run_or_checkpoint}: its stored config: {exc}") from exc
+        if lower_context(cfg.lower) != "qp":
+            raise ControllerError(f"{run_or_checkpoint}: lower={cfg.lower.name} (the "
                                   "NLS lower level) has no compiled controller; use "
                                   "blct.experiments.evaluate with the PPO policy")
-        train = cfg.get("train") or {}
-        clip = float(train.get("clip_obs", 10.0))
-        if not train.get("norm_obs", True):
+        ppo = cfg.train.ppo
+        if not ppo.norm_obs:
             obs_rms = None
-        params = sim_params(cfg) if world is None else world_params(sim_params(cfg), world)
-        ctl = cls(params, actor, obs_rms, clip, policy_gradient(cfg["lower"]), backend, fallback,
-                  cfg)
+        params = cfg.sim if world is None else world_params(cfg.sim, world)
+        ctl = cls(params, actor, obs_rms, float(ppo.clip_obs), policy_gradient(cfg.lower),
+                  backend, fallback, cfg)
         if map is not None:
             ctl.set_map(map)
         return ctl

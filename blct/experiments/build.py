@@ -19,7 +19,9 @@ from bilevel.rl.ppo import PPO
 from blct import scenarios
 from blct.checkpoint import restore
 from blct.config import SimParams
-from blct.experiments.run_config import (
+from blct.lower.modes import lower_context, policy_gradient
+from blct.lower.qp import DQCTLowerLevel
+from blct.run_config import (
     LOWER_CONFIGS,
     ConfigError,
     LowerConfig,
@@ -27,8 +29,6 @@ from blct.experiments.run_config import (
     RunConfig,
     overridden_keys,
 )
-from blct.lower.modes import lower_context, policy_gradient
-from blct.lower.qp import DQCTLowerLevel
 from blct.sim.simulator import DQCTSim
 
 __all__ = ["VALIDATION_SEED", "seed_everything", "build_lower", "build_policy", "ppo_config",

@@ -26,15 +26,15 @@ import yaml
 
 from blct.checkpoint import CheckpointError, load_checkpoint
 from blct.experiments.build import build_lower, checkpoint_run_config, evaluation_ppo
-from blct.experiments.run_config import (
+from blct.experiments.run_eval import json_safe, run_evaluation
+from blct.experiments.train import train
+from blct.model.kernel_cache import on_first_compile
+from blct.run_config import (
     ConfigError,
     RunConfig,
     overridden_keys,
     resume_config,
 )
-from blct.experiments.run_eval import json_safe, run_evaluation
-from blct.experiments.train import train
-from blct.model.kernel_cache import on_first_compile
 
 CONFIG_MODULE = "blct.conf"
 #: The job's log file in its run folder (Hydra names it after the script, examples/dqct.py).
@@ -118,7 +118,7 @@ def prepare(cfg: Mapping[str, Any], overrides: Sequence[str] = (),
     """The validated, typed configuration and run folder of a job (nothing written yet).
 
     With ``resume`` the run folder is the resumed one and the configuration its stored one,
-    changed only as :func:`blct.experiments.run_config.resume_config` allows (resume
+    changed only as :func:`blct.run_config.resume_config` allows (resume
     merges plain dicts; the typed config is built from the result).
     """
     if cfg.get("resume"):
@@ -166,7 +166,7 @@ def run_job(cfg: Mapping[str, Any], run_dir: Path, overrides: Sequence[str] = ()
             ) -> dict[str, Any]:
     """Validate ``cfg``, then train (or resume, or load for ``mode=eval``) and evaluate.
 
-    Raises :class:`~blct.experiments.run_config.ConfigError` for a bad value and
+    Raises :class:`~blct.run_config.ConfigError` for a bad value and
     :class:`~blct.checkpoint.CheckpointError` for an unusable checkpoint, both before
     anything is
     written. Returns ``{"run_dir": ..., "eval": summary or None}``.

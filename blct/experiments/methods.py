@@ -37,8 +37,8 @@ from blct.config import SimParams, world_params
 from blct.experiments.build import evaluation_ppo
 from blct.experiments.evaluate import evaluate, policy_controller
 from blct.experiments.paper import LABELS
-from blct.experiments.run_config import RunConfig
 from blct.lower.modes import policy_gradient
+from blct.run_config import RunConfig
 from blct.worlds import Controller, EvalResult
 
 METHODS = ("astar", "rrtstar", "rl", "blct")

@@ -17,8 +17,8 @@ from blct import scenarios
 from blct.config import SimParams
 from blct.experiments.build import make_eval_sim
 from blct.experiments.evaluate import evaluate, policy_controller
-from blct.experiments.run_config import RunConfig
 from blct.lower.modes import lower_context, policy_gradient
+from blct.run_config import RunConfig
 from blct.worlds import EvalResult
 
 __all__ = ["EVAL_TIMING_KEYS", "json_safe", "write_json", "run_evaluation",

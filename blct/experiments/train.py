@@ -40,8 +40,8 @@ from blct.experiments.build import (
     validation_set,
 )
 from blct.experiments.evaluate import evaluate, policy_controller
-from blct.experiments.run_config import RunConfig
 from blct.lower.modes import lower_context
+from blct.run_config import RunConfig
 
 __all__ = ["TIMING_KEYS", "train", "read_metrics", "write_metrics", "plot_learning_curve"]
 

@@ -42,6 +42,7 @@ import torch
 from torch import Tensor
 
 from bilevel import QP
+from bilevel._numba import Kernel
 from blct.config import LowerParams, SimParams
 from blct.lower.robust import barrier_rate
 from blct.lower.row_kernels import (
@@ -52,7 +53,7 @@ from blct.lower.row_kernels import (
     WITNESS_SPEED,
 )
 from blct.lower.rows import FAR, H_CAP, N_VELOCITY_ROWS
-from blct.model.compiled import compiled_applies, float64_numpy
+from blct.model.compiled import float64_numpy, kernel_applies
 from blct.model.geometry import box_corners, point_box_distance
 from blct.model.kinematics import SIGNS, robot_velocity_matrix, team_boxes, unit
 
@@ -191,7 +192,7 @@ def barrier_rhs(d: Tensor, params: SimParams, target: Tensor | None = None) -> T
 
 def collision_rows(
     state: Tensor, walls: Tensor, wall_mask: Tensor, params: SimParams,
-    compiled: bool | None = None,
+    kernel: Kernel = "auto",
 ) -> tuple[Tensor, Tensor, Tensor]:
     """Control-barrier rows: the team's ``R = 3·3K`` closest vertex-box pairs.
 
@@ -206,9 +207,9 @@ def collision_rows(
     body left one out).
 
     Returns G (N, R, 5), h (N, R) and the witnesses' signed distances d (N, R).
-    ``compiled``: the numba kernel (:func:`blct.lower.row_kernels.collision_rows_batch`, same
+    ``kernel``: the numba kernel (:func:`blct.lower.row_kernels.collision_rows_batch`, same
     formulas) on CPU tensors without gradients by default; see
-    :func:`blct.model.compiled.compiled_applies`.
+    :func:`blct.model.compiled.kernel_applies`.
     """
     check_reach(params)
     team = params.team
@@ -216,7 +217,7 @@ def collision_rows(
     R = 3 * witness_slots(K)
     N, W = state.shape[0], walls.shape[1]
     bodies = team_boxes(state, team)  # (N, 3, 5)
-    if compiled_applies(compiled, state, walls):
+    if kernel_applies(kernel, state, walls):
         return _collision_rows_compiled(state, bodies, walls, wall_mask, params, K)
     # (a) body corners against each wall, (b) wall corners against each body.
     corners = box_corners(bodies)[:, :, None].expand(N, 3, W, 4, 2)
@@ -360,15 +361,15 @@ def _collision_rows_compiled(
 
 def constraint_rows(
     state: Tensor, walls: Tensor, wall_mask: Tensor, params: SimParams,
-    compiled: bool | None = None,
+    kernel: Kernel = "auto",
 ) -> dict[str, Tensor]:
     """The lower level's context: ``{"G": (N, m, 5), "h": (N, m)}``.
 
     On CPU without gradients both parts are written by the compiled kernels into one
-    array (see :func:`blct.model.compiled.compiled_applies`); otherwise torch.
+    array (see :func:`blct.model.compiled.kernel_applies`); otherwise torch.
     """
     check_reach(params)
-    if compiled_applies(compiled, state, walls):
+    if kernel_applies(kernel, state, walls):
         return _constraint_rows_compiled(state, walls, wall_mask, params)
     Gv, hv = velocity_rows(state, params)
     Gc, hc, _ = collision_rows(state, walls, wall_mask, params)

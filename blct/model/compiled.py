@@ -7,20 +7,22 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from bilevel._numba import AVAILABLE, Kernel, check_kernel
 
-def compiled_applies(compiled: bool | None, *tensors: Tensor) -> bool:
+
+def kernel_applies(kernel: Kernel, *tensors: Tensor) -> bool:
     """Whether to run a compiled CPU kernel (:mod:`blct.model.kernels`) instead of torch.
 
-    ``compiled=None`` (auto): when numba is available, every tensor is on the CPU and none
-    needs a gradient; ``False`` forces torch; ``True`` requires the kernel.
+    ``kernel="auto"``: when numba is available, every tensor is on the CPU and none needs a
+    gradient; ``"torch"`` forces torch; ``"numba"`` requires the kernel (the same switch as
+    :attr:`bilevel.NativeOptions.kernel`).
     """
-    from bilevel._numba import AVAILABLE
-
+    check_kernel(kernel)
     usable = AVAILABLE and all(
         t.device.type == "cpu" and not t.requires_grad for t in tensors)
-    if compiled and not usable:
-        raise ValueError("compiled=True needs numba and CPU tensors without gradients")
-    return usable if compiled is None else bool(compiled)
+    if kernel == "numba" and not usable:
+        raise ValueError('kernel="numba" needs numba and CPU tensors without gradients')
+    return usable if kernel == "auto" else kernel == "numba"
 
 
 def float64_numpy(x: Tensor) -> np.ndarray:

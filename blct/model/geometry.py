@@ -32,7 +32,8 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-from blct.model.compiled import compiled_applies, float64_numpy
+from bilevel._numba import Kernel
+from blct.model.compiled import float64_numpy, kernel_applies
 from blct.model.frames import _clamp_sym, _rotate, _sign, _to_local, _to_world
 
 __all__ = [
@@ -98,13 +99,13 @@ def _sat(a: Tensor, b: Tensor) -> tuple[Tensor, Tensor, Tensor]:
 
 
 def any_overlap(bodies: Tensor, walls: Tensor, wall_mask: Tensor,
-                compiled: bool | None = None) -> Tensor:
+                kernel: Kernel = "auto") -> Tensor:
     """Whether any of the ``(B, k, 5)`` bodies overlaps any valid ``(B, W, 5)`` wall, (B,).
 
     :func:`boxes_overlap` over all pairs; on CPU the compiled kernel
-    (:func:`blct.model.box_kernels.any_overlap_batch`, see :func:`compiled_applies`).
+    (:func:`blct.model.box_kernels.any_overlap_batch`, see :func:`kernel_applies`).
     """
-    if compiled_applies(compiled, bodies, walls):
+    if kernel_applies(kernel, bodies, walls):
         import numpy as np
 
         from blct.model import box_kernels as kernels

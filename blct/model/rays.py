@@ -4,7 +4,7 @@ simulator's lidar-like range readings.
 Conventions as :mod:`blct.model.geometry`: a box is ``(..., 5)`` = ``(cx, cy, heading,
 half_x, half_y)``; a ray that hits nothing within ``max_range`` reads ``max_range``, one
 starting inside a box reads 0. The compiled kernels (:mod:`blct.model.box_kernels`) run the
-same formulas on CPU tensors without gradients (:func:`blct.model.compiled.compiled_applies`).
+same formulas on CPU tensors without gradients (:func:`blct.model.compiled.kernel_applies`).
 """
 
 from __future__ import annotations
@@ -12,7 +12,8 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-from blct.model.compiled import compiled_applies, float64_numpy
+from bilevel._numba import Kernel
+from blct.model.compiled import float64_numpy, kernel_applies
 from blct.model.frames import _to_local
 
 __all__ = ["box_rays", "cast_rays", "ray_box_intersection"]
@@ -60,17 +61,17 @@ def ray_box_intersection(
 
 def cast_rays(
     origins: Tensor, directions: Tensor, boxes: Tensor, box_mask: Tensor, max_range: float,
-    compiled: bool | None = None,
+    kernel: Kernel = "auto",
 ) -> Tensor:
     """Lidar-like ranges ``(B, R)``: nearest hit over the valid boxes of each batch row.
 
     ``origins``/``directions`` are ``(B, R, 2)``, ``boxes`` ``(B, W, 5)`` and ``box_mask``
     ``(B, W)`` (True = box present), so maps with different wall counts can be padded to
     one shape. Masked boxes are ignored; a ray that hits nothing reads ``max_range``.
-    Extra leading dimensions in place of ``B`` also work (torch path). ``compiled``: see
-    :func:`compiled_applies` (the kernel takes exactly ``(B, R, 2)`` rays).
+    Extra leading dimensions in place of ``B`` also work (torch path). ``kernel``: see
+    :func:`kernel_applies` (the kernel takes exactly ``(B, R, 2)`` rays).
     """
-    if origins.ndim == 3 and compiled_applies(compiled, origins, directions, boxes):
+    if origins.ndim == 3 and kernel_applies(kernel, origins, directions, boxes):
         import numpy as np
 
         from blct.model import box_kernels as kernels
@@ -92,12 +93,12 @@ def cast_rays(
 
 def box_rays(
     boxes: Tensor, ray_box: Tensor, ray_angle: Tensor, walls: Tensor, wall_mask: Tensor,
-    max_range: float, compiled: bool | None = None,
+    max_range: float, kernel: Kernel = "auto",
 ) -> Tensor:
     """Ranges ``(B, R)`` of rays fixed to boxes: ray r leaves the centre of box
     ``ray_box[r]`` (of ``boxes (B, k, 5)``) at angle ``ray_angle[r]`` in that box's frame,
     against ``walls (B, W, 5)`` with ``wall_mask (B, W)``; :func:`cast_rays` otherwise."""
-    if compiled_applies(compiled, boxes, walls, ray_angle):
+    if kernel_applies(kernel, boxes, walls, ray_angle):
         import numpy as np
 
         from blct.model import box_kernels as kernels
@@ -111,4 +112,4 @@ def box_rays(
     origin = boxes[:, ray_box, :2]
     angle = boxes[:, ray_box, 2] + ray_angle
     dirs = torch.stack([torch.cos(angle), torch.sin(angle)], -1)
-    return cast_rays(origin, dirs, walls, wall_mask, max_range, compiled=False)
+    return cast_rays(origin, dirs, walls, wall_mask, max_range, kernel="torch")

@@ -47,8 +47,9 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from bilevel._numba import Kernel
 from blct.config import SimParams
-from blct.model.compiled import compiled_applies
+from blct.model.compiled import kernel_applies
 from blct.model.kinematics import robot_velocity_matrix
 from blct.model.locomotion import sample_episode
 from blct.scenarios import LayoutBatch
@@ -74,10 +75,10 @@ class DQCTSim(Observing):
         context: which lower level the context is for: ``"qp"`` (the QP's constraint rows,
             :func:`blct.lower.qp.constraint_rows`) or ``"nls"`` (velocity rows, state
             and nearest walls, :func:`blct.lower.nls.nls_context`).
-        compiled: run step, observation and context as compiled per-environment kernels
-            (:mod:`blct.sim.step_kernels`, same formulas in float64): ``None`` (default) on CPU
-            when numba is importable, ``False`` the batched torch path (the reference, and
-            the GPU path), ``True`` requires the kernels.
+        kernel: run step, observation and context as compiled per-environment kernels
+            (:mod:`blct.sim.step_kernels`, same formulas in float64): ``"auto"`` (default) on
+            CPU when numba is importable, ``"torch"`` the batched torch path (the reference,
+            and the GPU path), ``"numba"`` requires the kernels.
     """
 
     metadata_fps = 10
@@ -92,7 +93,7 @@ class DQCTSim(Observing):
         device: str | torch.device = "cpu",
         dtype: torch.dtype = torch.float32,
         context: str = "qp",
-        compiled: bool | None = None,
+        kernel: Kernel = "auto",
     ) -> None:
         if isinstance(num_envs, bool) or not isinstance(num_envs, int) or num_envs < 1:
             raise ValueError(f"num_envs must be a positive int, got {num_envs!r}")
@@ -121,11 +122,8 @@ class DQCTSim(Observing):
         self._specs = [(name, (num_envs, *tail), dtype if floating else torch.long)
                        for name, (tail, floating, _) in _FIELDS.items()]
         self._allocate()
-        kernel_dtype = dtype in (torch.float32, torch.float64)
-        if compiled and not kernel_dtype:
-            raise ValueError(f"compiled=True needs float32 or float64, got {dtype}")
         self._world = None
-        if kernel_dtype and compiled_applies(compiled, self.state):
+        if kernel_applies(kernel, self.state):  # (the dtype is float32 or float64 here)
             from blct.sim.compiled_world import CompiledWorld
 
             self._world = CompiledWorld(self.pool, self.params, self.ray_dirs)

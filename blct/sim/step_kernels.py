@@ -12,7 +12,7 @@ walls never move) and geodesic grid by index.
 
 :class:`CompiledWorld` holds those per-pool arrays and calls the kernels; the simulator
 uses it on CPUs when numba is importable and keeps the torch path (the reference these are
-tested against in ``tests/test_sim_compiled.py``) for GPUs and ``compiled=False``. With
+tested against in ``tests/test_sim_compiled.py``) for GPUs and ``kernel="torch"``. With
 ``torch.set_num_threads(k)``, k > 1, both passes split the batch over numba threads
 (:func:`bilevel._numba.launch`).
 
