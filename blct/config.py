@@ -22,17 +22,28 @@ from blct.model.locomotion import LocomotionParams, preset
 LocomotionWorld = Any
 
 
+def _is_real(value: Any) -> bool:
+    """A finite int or float, not a bool (``True`` is an int to Python, never a speed here)."""
+    return (isinstance(value, (int, float)) and not isinstance(value, bool)
+            and math.isfinite(value))
+
+
+def _is_count(value: Any) -> bool:
+    """An int that is not a bool."""
+    return isinstance(value, int) and not isinstance(value, bool)
+
+
 def _positive(obj: Any, *names: str) -> None:
     for name in names:
         value = getattr(obj, name)
-        if not isinstance(value, (int, float)) or not math.isfinite(value) or value <= 0:
+        if not _is_real(value) or value <= 0:
             raise ValueError(f"{type(obj).__name__}.{name} must be > 0, got {value!r}")
 
 
 def _non_negative(obj: Any, *names: str) -> None:
     for name in names:
         value = getattr(obj, name)
-        if not isinstance(value, (int, float)) or not math.isfinite(value) or value < 0:
+        if not _is_real(value) or value < 0:
             raise ValueError(f"{type(obj).__name__}.{name} must be ≥ 0, got {value!r}")
 
 
@@ -121,7 +132,7 @@ class LowerParams:
                 f"LowerParams.predict_lag must be true or false, got {self.predict_lag!r}")
         if self.alpha > 1:
             raise ValueError(f"LowerParams.alpha must be in (0, 1], got {self.alpha}")
-        if not isinstance(self.walls_per_body, int) or self.walls_per_body < 1:
+        if not _is_count(self.walls_per_body) or self.walls_per_body < 1:
             raise ValueError(
                 f"LowerParams.walls_per_body must be a positive int, got {self.walls_per_body!r}"
             )
@@ -183,7 +194,7 @@ class SimParams:
                 "with an active locomotion model")
         for name in ("payload_rays", "robot_rays"):
             value = getattr(self, name)
-            if not isinstance(value, int) or value < 0:
+            if not _is_count(value) or value < 0:
                 raise ValueError(f"SimParams.{name} must be an int ≥ 0, got {value!r}")
 
     @property

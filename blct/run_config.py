@@ -144,7 +144,7 @@ def _nls_solver_options() -> tuple[str, ...]:
 def validate_lower(lower: Mapping[str, Any]) -> None:
     """Raise :class:`ConfigError` for an unknown ``lower`` option, key or value."""
     name = lower.get("name")
-    if name not in LOWER_CONFIGS:
+    if not isinstance(name, str) or name not in LOWER_CONFIGS:
         raise ConfigError(f"lower.name={name!r} is not a lower level; choose "
                           f"lower={{{','.join(LOWER_CONFIGS)}}}")
     schema = LOWER_CONFIGS[name]
@@ -212,10 +212,12 @@ def validate(cfg: Mapping[str, Any]) -> None:
     if "scenario" not in cfg or not cfg["scenario"]:
         raise ConfigError(f"choose a scenario: +scenario={{{','.join(scenarios.SCENARIOS)}}}")
     scen = cfg["scenario"]
-    try:
-        scenarios.make_generator(scen["name"])
-    except ValueError as exc:
-        raise ConfigError(str(exc)) from exc
+    if not isinstance(scen, Mapping):
+        raise ConfigError(f"scenario must be a scenario group (+scenario=<name>), got {scen!r}")
+    name = scen.get("name")
+    if not isinstance(name, str) or name not in scenarios.SCENARIOS:
+        raise ConfigError(f"scenario.name={name!r} is not a scenario; valid: "
+                          f"{', '.join(scenarios.SCENARIOS)} (+scenario=<name>)")
     _unknown(scen, ("name", "pool_size", "hard_fraction"), "scenario")
     _int(scen.get("pool_size", 1), "scenario.pool_size")
     frac = scen.get("hard_fraction", 0.0)

@@ -44,7 +44,7 @@ from blct import scenarios
 from blct.experiments import compare
 from blct.experiments.checkpoints import (
     RUN_ROOT,
-    TRAIN_STEPS,
+    default_train_steps,
     missing_checkpoints,
     parse_checkpoint_items,
 )
@@ -185,7 +185,7 @@ def plan(args: argparse.Namespace, checkpoints: dict[str, dict[str, str]]) -> st
     if todo:
         lines.append(
             f"training {len(todo)} missing checkpoint(s) first, one after another, "
-            f"{TRAIN_STEPS:,} steps each (a few minutes each on one core): "
+            f"{default_train_steps():,} steps each (the default command's budget): "
             + ", ".join(f"{m}/{s} into {d}" for m, s, d in todo)
             + " (--checkpoints names existing ones, --no-train refuses instead)")
     lines.append(f"evaluating {', '.join(args.methods)} on {', '.join(args.scenarios)}: {n} "

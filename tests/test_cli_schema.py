@@ -64,7 +64,7 @@ def hydra_value(value: Any) -> str:
     return str(value)
 
 
-def wrong_values(default: Any, key: str = "") -> list[Any]:
+def wrong_values(default: Any) -> list[Any]:
     """Values of the wrong type (or a float that is not finite) for a key whose default is
     ``default``: each must be refused."""
     text = "not_a_valid_value"
@@ -73,10 +73,7 @@ def wrong_values(default: Any, key: str = "") -> list[Any]:
     if isinstance(default, int):
         return [text, 1.5, True, [default]]
     if isinstance(default, float):
-        # (sim.*: no bool: SimParams takes sim.x=true as 1.0 - found by this test, not
-        # yet refused; docs/performance.md)
-        return [text, [default], math.nan, math.inf, -math.inf,
-                *([] if key.startswith("sim.") else [True])]
+        return [text, [default], math.nan, math.inf, -math.inf, True]
     if isinstance(default, list | tuple):
         return [text, 7, [text], []] if default and not isinstance(default[0], str) else \
             [text, 7, [text]]
@@ -126,7 +123,7 @@ def command_lines(draw: st.DrawFn) -> tuple[list[str], list[str]]:
         if draw(st.booleans()):
             value = keys[key]  # the composed default: valid by construction
         else:
-            value = draw(st.sampled_from(wrong_values(keys[key], key)))
+            value = draw(st.sampled_from(wrong_values(keys[key])))
             invalid.append(key)
         overrides.append(f"{key}={hydra_value(value)}")
     if draw(st.integers(0, 5)) == 0:  # a misspelt key

@@ -57,7 +57,7 @@ def test_every_acrl_setting_is_checked_by_name(data):
         if data.draw(st.booleans()):
             set_key(cfg, key, SCHEMA[key])
         else:
-            set_key(cfg, key, data.draw(st.sampled_from(wrong_values(SCHEMA[key], key))))
+            set_key(cfg, key, data.draw(st.sampled_from(wrong_values(SCHEMA[key]))))
             invalid.append(key)
     assert check_config is not None
     if not invalid:

@@ -40,7 +40,10 @@ def test_the_plan_is_said_before_anything_runs(cli, capsys):
     out = capsys.readouterr().out
     first = out.splitlines()[0]
     # no checkpoint here: the six learned runs are trained first, and it says so
-    assert first.startswith("training 6 missing checkpoint(s) first") and "200,000 steps" in first
+    # with the default command's budget: the checkpoints a table evaluates are the ones
+    # `python examples/dqct.py +scenario=<s>` trains (they were trained at 200k while the
+    # default was 800k)
+    assert first.startswith("training 6 missing checkpoint(s) first") and "800,000 steps" in first
     for m in ("rl", "blct"):
         for s in ("left", "forward", "right"):
             assert f"{m}/{s} into runs/compare/{s}-" in first
@@ -76,3 +79,15 @@ def test_default_output_is_a_new_folder_and_overwriting_needs_asking(cli, capsys
     assert cli.main([*args, "--overwrite"]) == 0
     assert cli.calls[-1]["out"] == "results/compare"
     assert (committed / "table1.md").read_text() == "| table |\n"
+
+
+def test_a_missing_checkpoint_is_trained_as_the_default_command_trains():
+    from blct.experiments.checkpoints import default_train_steps, train_overrides
+    from blct.experiments.job import compose
+
+    assert default_train_steps() == compose(["+scenario=left"])["train"]["total_steps"]
+    for method in ("rl", "blct"):
+        overrides = train_overrides(method, "forward")
+        assert not any(o.startswith("train.total_steps") for o in overrides)
+        assert compose(overrides)["train"] == compose(["+scenario=forward"])["train"]
+    assert "train.total_steps=5000" in train_overrides("rl", "left", 5000)

@@ -138,6 +138,13 @@ def test_train_fields_once_hidden_from_hydra_are_settable():
     ("device=tpu", "device"),
     ("device=banana", "device"),
     ("sim.dt=-1", "dt"),
+    ("sim.team.vx_max=true", "vx_max"),  # a bool is not a speed (it read as 1.0)
+    ("sim.lower.tube=true", "tube"),
+    ("sim.payload_rays=true", "payload_rays"),
+    ("sim.lower.walls_per_body=true", "walls_per_body"),
+    ("scenario.name=[left]", "scenario.name"),  # was a TypeError (unhashable list)
+    ("scenario.name=nowhere", "scenario.name"),
+    ("lower.name=[qp]", "lower.name"),  # was a TypeError (unhashable list)
     ("+train.nonsense=1", "nonsense"),
     ("+eval.nonsense=1", "nonsense"),
     ("+nonsense=1", "nonsense"),

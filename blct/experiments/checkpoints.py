@@ -11,24 +11,34 @@ import torch
 
 from blct.experiments.paper import MODE_OF, TRAIN_OVERRIDES
 
-__all__ = ["train_overrides", "ensure_checkpoint", "missing_checkpoints",
-           "parse_checkpoint_items"]
+__all__ = ["default_train_steps", "train_overrides", "ensure_checkpoint",
+           "missing_checkpoints", "parse_checkpoint_items"]
 
-#: Where :func:`ensure_checkpoint` trains a missing checkpoint, and for how long.
+#: Where :func:`ensure_checkpoint` trains a missing checkpoint (with the default command's
+#: budget, ``train.total_steps`` of ``configs/dqct/train/default.yaml``: the checkpoint a
+#: table evaluates is the one ``python examples/dqct.py +scenario=<s>`` would train).
 RUN_ROOT = "runs/compare"
-TRAIN_STEPS = 200_000
+
+
+def default_train_steps() -> int:
+    """``train.total_steps`` of the default training configuration."""
+    from blct.experiments.job import compose
+
+    return int(compose(["+scenario=left"])["train"]["total_steps"])
 
 
 def _print(message: str) -> None:
     print(message, flush=True)
 
 
-def train_overrides(method: str, scenario: str, total_steps: int = 200_000) -> list[str]:
-    """The ``examples/dqct.py`` overrides that train ``method`` (``rl`` or ``blct``)."""
+def train_overrides(method: str, scenario: str, total_steps: int | None = None) -> list[str]:
+    """The ``examples/dqct.py`` overrides that train ``method`` (``rl`` or ``blct``):
+    the default command's budget unless ``total_steps`` is given."""
     if method not in TRAIN_OVERRIDES:
         raise ValueError(f"only learned methods have checkpoints, not {method!r}")
-    return [f"+scenario={scenario}", *TRAIN_OVERRIDES[method],
-            f"train.total_steps={int(total_steps)}", "eval.gif=false", "threads=1"]
+    budget = [] if total_steps is None else [f"train.total_steps={int(total_steps)}"]
+    return [f"+scenario={scenario}", *TRAIN_OVERRIDES[method], *budget, "eval.gif=false",
+            "threads=1"]
 
 
 def _existing(method: str, scenario: str, path: str | Path | None,
@@ -53,7 +63,7 @@ def missing_checkpoints(methods: Sequence[str], scenarios: Sequence[str],
 
 def ensure_checkpoint(method: str, scenario: str, path: str | Path | None,
                       train_missing: bool = True, run_root: str | Path = RUN_ROOT,
-                      total_steps: int = TRAIN_STEPS,
+                      total_steps: int | None = None,
                       log: Callable[[str], None] | None = _print) -> Path:
     """``path`` if it exists; else train one (``<run_root>/<scenario>-<mode>``) and return
     its ``checkpoints/best.pt``. Relative paths are taken from the working directory (the
