@@ -107,10 +107,23 @@ class LowerParams:
     # its approach speed per step, so rows with α > g can become infeasible a step later
     # (blct.lower.robust.barrier_rate); no-op in the ideal world
     lag_rate: bool = True
+    # command-rate rows: each robot's own-frame command stays within a·Δt/g of the team
+    # command its lag state amounts to, per axis (a the rate limit, g the lag's per-step
+    # response), so its executed velocity changes by at most a·Δt a step; and the barrier
+    # rate α is capped at the share a braking team sheds per step, Δt/N_max (the
+    # backup-brake argument: blct.lower.robust.rate_steps, barrier_rate)
+    rate_rows: bool = False
+    # the rate rows' limits: linear (m/s², per own-frame axis) and yaw (rad/s²); 0 = the
+    # world preset's locomotion.accel_max at its gentlest randomised draw
+    rate_linear: float = 0.0
+    rate_yaw: float = 0.0
 
     def __post_init__(self) -> None:
         _positive(self, "alpha", "d_safe", "yaw_weight", "omega_payload_max")
-        _non_negative(self, "tube")
+        _non_negative(self, "tube", "rate_linear", "rate_yaw")
+        if not isinstance(self.rate_rows, bool):
+            raise ValueError(
+                f"LowerParams.rate_rows must be true or false, got {self.rate_rows!r}")
         if not isinstance(self.lag_rate, bool):
             raise ValueError(
                 f"LowerParams.lag_rate must be true or false, got {self.lag_rate!r}")

@@ -15,7 +15,7 @@ the same for ``B`` teams at once, each on one of the maps of :meth:`Controller.s
 One decision is what evaluation does (the deterministic policy), with nothing else: the
 observation and the lower level's constraint rows are written in place by the
 simulator's compiled kernels (:func:`blct.sim.world_kernels._observe_context_range`), the
-robust lower level's adjustment (lag prediction, tube) applied with the run's stored
+robust lower level's adjustment (lag prediction, tube, command-rate rows) applied with the run's stored
 locomotion preset, the observation normalised with the checkpoint's statistics, the
 actor's mean computed (no critic, no distribution, no autograd), and the QP solved by the
 compiled dual active-set kernel (:mod:`bilevel.qp.active_set`) directly. Only a *certified*
@@ -82,6 +82,7 @@ from blct.controller.kernels import (
     _F_MARGIN_RHS,
     _F_POLICY_SCALE,
     _F_Q,
+    _F_RATE,
     _F_RAY_RANGE,
     _F_SIZE,
     _F_W,
@@ -91,6 +92,7 @@ from blct.controller.kernels import (
     _I_NORM,
     _I_PREDICT,
     _I_QP,
+    _I_RATE,
     _I_SIZES,
     decide_batch,
     prepare_batch,
@@ -155,6 +157,8 @@ class Controller:
         margin = robust_lower.tube_margin(params) if robust else 0.0
         fp[_F_MARGIN_RHS] = alpha * margin / params.dt if margin > 0 else 0.0
         fp[_F_LINK] = team.link_length
+        if low.rate_rows:
+            fp[_F_RATE:_F_RATE + 3] = robust_lower.rate_steps(params)
         fp[_F_CLIP] = clip_obs
         # The objective as the training-time builder forms it (float32 W, Q = WᵀW)
         W = objective_matrix(params, torch.float32)
@@ -169,6 +173,7 @@ class Controller:
         ip[_I_PREDICT] = int(predict)
         ip[_I_NORM] = int(obs_rms is not None)
         ip[_I_QP] = int(self.uses_qp)
+        ip[_I_RATE] = int(low.rate_rows)
         ip[_I_LAYERS] = len(sizes) - 1
         ip[_I_SIZES:] = sizes
         self.ip = ip
@@ -378,7 +383,7 @@ class Controller:
 
 #: The lower level's options this controller implements (blct.lower.qp, robust_lower).
 SUPPORTED_LOWER = ("alpha", "d_safe", "yaw_weight", "walls_per_body", "omega_payload_max",
-                   "predict_lag", "tube", "lag_rate")
+                   "predict_lag", "tube", "lag_rate", "rate_rows", "rate_linear", "rate_yaw")
 
 
 def _check_lower_supported(params: SimParams) -> None:

@@ -20,6 +20,7 @@ import numpy as np
 
 from bilevel._numba import njit
 from bilevel.qp import active_set
+from blct.lower.robust_kernels import rate_rows_env
 from blct.lower.rows import FAR, H_CAP, N_VELOCITY_ROWS
 from blct.model.box_kernels import FAST
 from blct.model.kernel_cache import drop_stale_cache
@@ -32,9 +33,11 @@ _F_RAY_RANGE, _F_LIMITS, _F_ALPHA, _F_D_SAFE, _F_DT = 10, 11, 15, 16, 17
 _F_GAINS, _F_MARGIN_RHS, _F_LINK, _F_CLIP, _F_Q = 18, 21, 22, 23, 24  # Q: 25 entries
 _F_FEAS_TOL, _F_CERT_TOL, _F_W = 49, 50, 51  # W: 30 entries (6 × 5)
 _F_POLICY_SCALE = 81  # the policy's action_scale buffer (float32 values): 5 entries
-_F_SIZE = 86
+_F_RATE = 86  # the command-rate rows' steps δ (v_x, v_y, ω): 3 entries
+_F_SIZE = 89
 # ... and of the integer vector ``ip``.
-_I_K, _I_PREDICT, _I_NORM, _I_QP, _I_LAYERS, _I_MAX_STEPS, _I_SIZES = 0, 1, 2, 3, 4, 5, 6
+_I_K, _I_PREDICT, _I_NORM, _I_QP, _I_LAYERS, _I_MAX_STEPS, _I_RATE = 0, 1, 2, 3, 4, 5, 6
+_I_SIZES = 7
 
 
 @njit(cache=True)
@@ -136,7 +139,7 @@ def _valid(x):
 def _prepare(state, last_cmd, velocity, index, frames, corners, wall_mask, goal, fields,
              origins, resolution, rays, ray_box, fp, ip, norm, obs, G, h):
     """Observation (normalised, float32-rounded), and the lower level's rows (robust
-    adjustment applied) of every team, into ``obs (B, D)``, ``G (B, m, 5)``, ``h (B, m)``
+    adjustment and command-rate rows applied) of every team, into ``obs (B, D)``, ``G (B, m, 5)``, ``h (B, m)``
     (float32, as the simulator writes them)."""
     B = state.shape[0]
     rows = np.arange(B)
@@ -167,6 +170,10 @@ def _prepare(state, last_cmd, velocity, index, frames, corners, wall_mask, goal,
     if want_ctx and (predict or margin_rhs > 0.0):
         for b in range(B):
             _robust_rows(state[b], velocity[b], G[b], h[b], fp, predict, margin_rhs)
+    if want_ctx and ip[_I_RATE] != 0:  # command-rate rows (blct.lower.robust_kernels)
+        for b in range(B):
+            rate_rows_env(G[b], h[b], velocity[b], fp[_F_LINK], fp[_F_RATE],
+                          fp[_F_RATE + 1], fp[_F_RATE + 2])
     if ip[_I_NORM] != 0:  # PPO.normalize_obs: float64 arithmetic, float32 result, clipped
         clip = fp[_F_CLIP]
         D = obs.shape[1]

@@ -43,6 +43,22 @@ keeps its keys ``G``, ``h``. Rows that do not bind (``G`` = 0, ``h`` = H_CAP) st
 they are. Infeasible instances (a lag state driving into a wall faster than the limits
 can undo) are relaxed and flagged by the QP layer as before.
 
+Command-rate rows (``lower.rate_rows``, off by default): robot ``k``'s own-frame command
+``c_k(z)`` (linear in ``z``: the velocity rows' own coefficients) stays within
+``δ = a·Δt/g`` per axis of ``c_k(r)``, ``r`` the team command the lag states amount to
+(:func:`lag_command`, scaled into the velocity box), ``a`` the rate limit
+(:func:`rate_limits`). Under the lag the executed velocity then changes by at most
+``g·δ = a·Δt`` a step: the walker's measured acceleration limit, which the lag
+prediction above does not model, is never exceeded (a bound of ``a·Δt`` on the command
+itself would let the team accelerate at only ``g·a``). They are 12 rows (2 robots × 3
+axes × 2 signs) with the normals of the 12 own-frame box rows, so they are written as a
+tightening of those rows' ``h`` (the intersection of two parallel half-spaces is the
+tighter one): a context keeps its shape. With them the barrier rate is capped at a
+braking team's per-step share (:func:`barrier_rate`, :func:`brake_rate`), so that the
+brake stays feasible (recursive feasibility: docs/design.md §7, "Command-rate rows").
+The compiled twin is :func:`blct.lower.robust_kernels.rate_rows_env` (the onboard
+controller's).
+
 Both options are on by default; what each does to success and collisions, per world and
 split, is measured in docs/robustness.md ("Robust lower level"). About 1 % of a trained
 policy's QPs under go1 are infeasible (relaxed); the layer's elastic fallback runs on the
@@ -65,7 +81,7 @@ from blct.model.kinematics import robot_velocity_matrix, unit
 def active(params: SimParams) -> bool:
     """Whether :func:`adjust_context` changes anything for these parameters."""
     low = params.lower
-    return bool((low.predict_lag and _has_lag(params))
+    return bool((low.predict_lag and _has_lag(params)) or low.rate_rows
                 or tube_margin(params) > 0 or braking_deceleration(params) > 0)
 
 
@@ -99,11 +115,60 @@ def barrier_rate(params: SimParams) -> float:
     wall. Measured on left's go1-trained checkpoint, eval only: go1_rough (g_min = 0.20)
     standard 84.3 → 96.3 %, hard 17.0 → 46.7 % success; go1 (g_min = 0.28) hard 96.7 →
     98.0 %. In the ideal world (g = 1) α is unchanged.
+
+    With ``lower.rate_rows`` α is also capped at :func:`brake_rate`, the share of its
+    approach speed a braking team sheds per step under the rate limits.
     """
     alpha = params.lower.alpha
-    if not params.lower.lag_rate or not _has_lag(params):
-        return alpha
-    return min(alpha, *nominal_gains(params))
+    if params.lower.lag_rate and _has_lag(params):
+        alpha = min(alpha, *nominal_gains(params))
+    if params.lower.rate_rows:
+        alpha = min(alpha, brake_rate(params))
+    return alpha
+
+
+def rate_limits(params: SimParams) -> tuple[float, float]:
+    """``(a_lin, a_yaw)`` (m/s² per own-frame linear axis, rad/s²) of the command-rate rows:
+    ``lower.rate_linear`` / ``lower.rate_yaw``, each 0 meaning the world preset's
+    ``locomotion.accel_max`` at its gentlest randomised draw ``a·(1 − r)``. Raises when the
+    rows are on and a limit is 0 (the ideal preset has none: give one)."""
+    low, loco = params.lower, params.locomotion
+    shrink = 1.0 - loco.randomize
+    a_lin = low.rate_linear if low.rate_linear > 0 else loco.accel_max[0] * shrink
+    a_yaw = low.rate_yaw if low.rate_yaw > 0 else loco.accel_max[1] * shrink
+    if low.rate_rows and not (a_lin > 0 and a_yaw > 0):
+        raise ValueError(
+            "sim.lower.rate_rows needs positive rate limits: set sim.lower.rate_linear and "
+            "sim.lower.rate_yaw, or use a locomotion preset with accel_max (e.g. "
+            f"locomotion=go1_walking); got linear {a_lin}, yaw {a_yaw}")
+    return a_lin, a_yaw
+
+
+def rate_steps(params: SimParams) -> tuple[float, float, float]:
+    """``δ = a·Δt/g`` per own-frame axis (v_x, v_y, ω): how far a robot's command may lead
+    the team command of its lag state so that the executed velocity, which closes the
+    share ``g`` of the gap a step (:func:`nominal_gains`), changes by at most ``a·Δt``."""
+    a_lin, a_yaw = rate_limits(params)
+    gx, gy, gw = nominal_gains(params) if _has_lag(params) else (1.0, 1.0, 1.0)
+    dt = params.dt
+    return a_lin * dt / gx, a_lin * dt / gy, a_yaw * dt / gw
+
+
+def brake_rate(params: SimParams) -> float:
+    """``Δt / N_max``: the share of every velocity a proportional brake sheds per step
+    under the rate limits, ``N_max = max(hypot(v_x,max, v_y,max)/a_lin, ω_max/a_yaw)`` the
+    longest a robot inside the velocity box takes to stop.
+
+    Why: scaling the whole executed team command by ``1 − Δt/N_max`` changes each robot's
+    linear velocity by at most ``a_lin·Δt`` (in norm, as the locomotion model limits it)
+    and its yaw rate by ``a_yaw·Δt``, so the rate rows admit it, and it scales every
+    witness's approach speed by the same factor. A barrier row written with α ≤ Δt/N_max
+    then holds for that brake a step later (docs/design.md §7): the QP stays feasible.
+    0.084 in go1_walking (a 0.75 m/s², 2 rad/s²; N_max = 1.19 s, the forward axis)."""
+    a_lin, a_yaw = rate_limits(params)
+    team = params.team
+    n_max = max(math.hypot(team.vx_max, team.vy_max) / a_lin, team.omega_max / a_yaw)
+    return min(1.0, params.dt / n_max)
 
 
 def tube_margin(params: SimParams) -> float:
@@ -155,10 +220,46 @@ def lag_map(state: Tensor, u: Tensor, params: SimParams) -> tuple[Tensor, Tensor
     return M, m
 
 
+def lag_command(Gv: Tensor, u: Tensor, link_length: float) -> Tensor:
+    """``r (N, 5)``: the team command the robots' lag states ``u (N, 2, 3)`` amount to — the
+    payload twist fitted to their velocities by least squares, as the simulator fits it
+    (:func:`blct.model.kinematics.payload_twist_from_robots`), and their yaw rates. Each
+    robot's forward / lateral unit vectors in the payload frame are read from its velocity
+    rows ``Gv (N, 14, 5)`` (rows 4k and 4k + 2), so the rate rows and the box rows use the
+    same numbers in every path. In ``Gv``'s dtype."""
+    u = u.to(Gv.dtype)
+    e, e_perp = Gv[:, [0, 4], :2], Gv[:, [2, 6], :2]  # (N, 2, 2)
+    v = e * u[..., 0:1] + e_perp * u[..., 1:2]  # payload-frame linear velocities
+    r = torch.empty(Gv.shape[0], 5, dtype=Gv.dtype, device=Gv.device)
+    r[:, :2] = 0.5 * (v[:, 0] + v[:, 1])
+    r[:, 2] = (v[:, 0, 1] - v[:, 1, 1]) / link_length
+    r[:, 3:5] = u[..., 2]
+    return r
+
+
+def rate_bounds(Gv: Tensor, hv: Tensor, u: Tensor, params: SimParams) -> Tensor:
+    """The velocity rows' ``h (N, 14)`` tightened by the command-rate rows: for the 12
+    own-frame rows ``i`` (robot k's ±forward, ±lateral at 4k.., the yaw rates at 8..11),
+    ``h_i ← min(h_i, G_i·r̄ + δ_i)`` with ``r̄ = μ·r`` the lag states' team command
+    (:func:`lag_command`) scaled into the box (``μ = min(1, min_i h_i/|G_i r|)``), so ``z = r̄``
+    satisfies every velocity row and every rate row: they are never infeasible together.
+    Computed in float64, rounded to ``hv``'s dtype once (the compiled twin does the same)."""
+    G64, h64 = Gv.double(), hv.double()
+    r = lag_command(G64, u.double(), params.team.link_length)
+    Gr = torch.einsum("nic,nc->ni", G64, r)
+    over = Gr.abs() > h64
+    mu = torch.where(over, h64 / Gr.abs().clamp_min(1e-300), torch.ones_like(h64)).amin(-1)
+    dx, dy, dw = rate_steps(params)
+    delta = h64.new_tensor([dx, dx, dy, dy] * 2 + [dw] * 4)
+    tight = torch.minimum(h64[:, :12], mu[:, None] * Gr[:, :12] + delta)
+    return torch.cat([tight, h64[:, 12:]], 1).to(hv.dtype)
+
+
 def adjust_context(context: Mapping[str, Tensor], state: Tensor, u: Tensor,
                    params: SimParams) -> dict[str, Tensor]:
     """The context with its barrier rows (``G``, ``h`` from ``N_VELOCITY_ROWS``) written for the
-    executed command (``lower.predict_lag``) and tightened by the tube (``lower.tube``);
+    executed command (``lower.predict_lag``) and tightened by the tube (``lower.tube``), and
+    its velocity rows tightened by the command-rate rows (``lower.rate_rows``);
     ``state (N, 5)`` the poses the rows are for, ``u (N, 2, 3)`` the robots' lag states.
     Returns a copy of ``context`` when none applies."""
     if not active(params):
@@ -185,7 +286,10 @@ def adjust_context(context: Mapping[str, Tensor], state: Tensor, u: Tensor,
     if margin > 0:
         hb = hb - tube_rhs
     hb = torch.where(binding, hb, h[:, N_VELOCITY_ROWS:])
+    hv = h[:, :N_VELOCITY_ROWS]
+    if params.lower.rate_rows:
+        hv = rate_bounds(G[:, :N_VELOCITY_ROWS], hv, u, params)
     out = dict(context)
     out["G"] = torch.cat([G[:, :N_VELOCITY_ROWS], Gb], 1)
-    out["h"] = torch.cat([h[:, :N_VELOCITY_ROWS], hb], 1)
+    out["h"] = torch.cat([hv, hb], 1)
     return out
