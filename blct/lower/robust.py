@@ -237,21 +237,32 @@ def lag_command(Gv: Tensor, u: Tensor, link_length: float) -> Tensor:
     return r
 
 
-def rate_bounds(Gv: Tensor, hv: Tensor, u: Tensor, params: SimParams) -> Tensor:
-    """The velocity rows' ``h (N, 14)`` tightened by the command-rate rows: for the 12
-    own-frame rows ``i`` (robot k's ±forward, ±lateral at 4k.., the yaw rates at 8..11),
-    ``h_i ← min(h_i, G_i·r̄ + δ_i)`` with ``r̄ = μ·r`` the lag states' team command
-    (:func:`lag_command`) scaled into the box (``μ = min(1, min_i h_i/|G_i r|)``), so ``z = r̄``
-    satisfies every velocity row and every rate row: they are never infeasible together.
-    Computed in float64, rounded to ``hv``'s dtype once (the compiled twin does the same)."""
+def rate_reference(Gv: Tensor, hv: Tensor, u: Tensor, params: SimParams) -> Tensor:
+    """``r̄ = μ·r (N, 5)``, float64: the lag states' team command (:func:`lag_command`)
+    scaled into the velocity box of the rows ``Gv (N, 14, 5)``, ``hv (N, 14)``, ``μ = min(1,
+    min_i h_i/|G_i r|)``: the centre of the command-rate rows, a command that satisfies
+    every velocity row (so the rate rows and the box are never infeasible together)."""
     G64, h64 = Gv.double(), hv.double()
     r = lag_command(G64, u.double(), params.team.link_length)
     Gr = torch.einsum("nic,nc->ni", G64, r)
     over = Gr.abs() > h64
     mu = torch.where(over, h64 / Gr.abs().clamp_min(1e-300), torch.ones_like(h64)).amin(-1)
+    return mu[:, None] * r
+
+
+def rate_bounds(Gv: Tensor, hv: Tensor, u: Tensor, params: SimParams) -> Tensor:
+    """The velocity rows' ``h (N, 14)`` tightened by the command-rate rows: for the 12
+    own-frame rows ``i`` (robot k's ±forward, ±lateral at 4k.., the yaw rates at 8..11),
+    ``h_i ← min(h_i, G_i·r̄ + δ_i)``, ``r̄`` the box-scaled lag command
+    (:func:`rate_reference`) and ``δ`` of :func:`rate_steps`: ``|c_k(z) − c_k(r̄)| ≤ δ``
+    per axis, so ``|c_k(z) − u_k| ≤ δ + |c_k(r̄) − u_k|``, the last term the lag states'
+    departure from one rigid team command (per-axis lags, bias, drift) and the scaling.
+    Computed in float64, rounded to ``hv``'s dtype once (the compiled twin does the same)."""
+    G64, h64 = Gv.double(), hv.double()
+    ref = torch.einsum("nic,nc->ni", G64[:, :12], rate_reference(Gv, hv, u, params))
     dx, dy, dw = rate_steps(params)
     delta = h64.new_tensor([dx, dx, dy, dy] * 2 + [dw] * 4)
-    tight = torch.minimum(h64[:, :12], mu[:, None] * Gr[:, :12] + delta)
+    tight = torch.minimum(h64[:, :12], ref + delta)
     return torch.cat([tight, h64[:, 12:]], 1).to(hv.dtype)
 
 

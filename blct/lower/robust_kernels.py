@@ -23,7 +23,7 @@ __all__ = ["rate_rows_batch", "rate_rows_env"]
 def rate_rows_env(G, h, u, link_length, dx, dy, dw):
     """:func:`blct.lower.robust.rate_bounds` of one team, in place: the velocity rows
     ``G[:14]``, ``h[:14]`` (any float dtype) and the robots' lag states ``u (2, 3)``;
-    ``h_i ← min(h_i, μ·G_i·r + δ_i)`` for the 12 own-frame rows, ``r`` the lag states'
+    ``h_i ← min(h_i, G_i·(μ·r) + δ_i)`` for the 12 own-frame rows, ``r`` the lag states'
     team command read through the rows' own unit vectors, ``μ`` its scale into the box."""
     f = np.float64
     r = np.empty(5)
@@ -41,19 +41,22 @@ def rate_rows_env(G, h, u, link_length, dx, dy, dw):
     r[1] *= 0.5
     r[2] = (vy[0] - vy[1]) / link_length
     r[3], r[4] = f(u[0, 2]), f(u[1, 2])
-    Gr = np.empty(14)
     mu = 1.0
     for i in range(14):
         acc = 0.0
         for c in range(5):
             acc += f(G[i, c]) * r[c]
-        Gr[i] = acc
         hi = f(h[i])
         if abs(acc) > hi:
             mu = min(mu, hi / abs(acc))
+    for c in range(5):
+        r[c] *= mu  # r̄, the rows' centre (blct.lower.robust.rate_reference)
     for i in range(12):
+        acc = 0.0
+        for c in range(5):
+            acc += f(G[i, c]) * r[c]
         delta = dw if i >= 8 else (dx if i % 4 < 2 else dy)
-        h[i] = min(f(h[i]), mu * Gr[i] + delta)
+        h[i] = min(f(h[i]), acc + delta)
 
 @njit(cache=True)
 def rate_rows_batch(G, h, u, link_length, dx, dy, dw):
