@@ -15,7 +15,7 @@ the same for ``B`` teams at once, each on one of the maps of :meth:`Controller.s
 One decision is what evaluation does (the deterministic policy), with nothing else: the
 observation and the lower level's constraint rows are written in place by the
 simulator's compiled kernels (:func:`blct.sim.world_kernels._observe_context_range`), the
-robust lower level's adjustment (lag prediction, tube, command-rate rows) applied with the run's stored
+robust lower level's adjustment (lag prediction, tube, rate rows) applied with the run's stored
 locomotion preset, the observation normalised with the checkpoint's statistics, the
 actor's mean computed (no critic, no distribution, no autograd), and the QP solved by the
 compiled dual active-set kernel (:mod:`bilevel.qp.active_set`) directly. Only a *certified*

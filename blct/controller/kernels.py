@@ -139,8 +139,8 @@ def _valid(x):
 def _prepare(state, last_cmd, velocity, index, frames, corners, wall_mask, goal, fields,
              origins, resolution, rays, ray_box, fp, ip, norm, obs, G, h):
     """Observation (normalised, float32-rounded), and the lower level's rows (robust
-    adjustment and command-rate rows applied) of every team, into ``obs (B, D)``, ``G (B, m, 5)``, ``h (B, m)``
-    (float32, as the simulator writes them)."""
+    adjustment and command-rate rows applied) of every team, into ``obs (B, D)``,
+    ``G (B, m, 5)``, ``h (B, m)`` (float32, as the simulator writes them)."""
     B = state.shape[0]
     rows = np.arange(B)
     for b in range(B):  # inputs within the simulator's ±STATE_LIMIT only (else False)
