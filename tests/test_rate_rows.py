@@ -153,7 +153,8 @@ def test_torch_and_compiled_rate_rows_agree(dtype):
 
 def test_simulator_contexts_carry_the_rate_rows_in_both_paths():
     """The simulator's torch and compiled paths hand the policy the same rows with the
-    rate rows on (go1_walking), and they are adjust_context's."""
+    rate rows on (go1_walking), and they are adjust_context's; the compiled path writes the
+    rate rows with the compiled kernel, bit for bit the torch reference's."""
     p = _params()
     pool = scenarios.stack(scenarios.training_pool("left", 4))
     ctxs = []
@@ -169,6 +170,13 @@ def test_simulator_contexts_carry_the_rate_rows_in_both_paths():
                               sim._wrapped(), sim.robot_velocity(), p)
         torch.testing.assert_close(ctx["h"], want["h"])
         torch.testing.assert_close(ctx["G"], want["G"])
+        # the rate rows of these very rows, compiled and torch: equal to the bit
+        st, u = sim._wrapped(), sim.robot_velocity()
+        plain = constraint_rows(st, walls, mask, p, kernel=kernel)
+        by_kernel = adjust_context(plain, st, u, p, kernel=kernel)
+        by_torch = adjust_context(plain, st, u, p, kernel="torch")
+        assert torch.equal(by_kernel["h"], by_torch["h"])
+        assert bool((by_torch["h"][:, :12] < plain["h"][:, :12]).any())
         ctxs.append(ctx)
     torch.testing.assert_close(ctxs[0]["h"], ctxs[1]["h"])
 

@@ -20,8 +20,8 @@ import numpy as np
 
 from bilevel._numba import njit
 from bilevel.qp import active_set
-from blct.lower.robust_kernels import rate_rows_env
-from blct.lower.rows import FAR, H_CAP, N_VELOCITY_ROWS
+from blct.lower.robust_kernels import rate_rows_env, robust_rows_env
+from blct.lower.rows import FAR, H_CAP
 from blct.model.box_kernels import FAST
 from blct.model.kernel_cache import drop_stale_cache
 from blct.sim.base import STATE_LIMIT
@@ -43,89 +43,6 @@ _I_SIZES = 7
 @njit(cache=True)
 def _f32(x):
     return np.float64(np.float32(x))
-
-
-@njit(cache=True)
-def _robust_rows(st, u, G, h, fp, predict, margin_rhs):
-    """:func:`blct.lower.robust.adjust_context` of one team's rows (float32 arrays, in
-    place): barrier rows written for the executed command ``M z + m(u)`` (``predict``) and
-    tightened by the tube (``margin_rhs`` = α·margin/Δt); rows that do not bind stay.
-
-    In float32 arithmetic, operation by operation in the training path's order (each
-    float64 result rounded to float32 is the float32 operation's result: +, −, ×, ÷ of
-    float32 values are exact in float64 before the rounding), so the rows agree with it to
-    the last bit except where torch's vectorised cos/sin round differently (≈ 5 % of
-    values, one ulp). Compiled without fast-math (no contraction, no reciprocals)."""
-    f = _f32
-    L = f(fp[_F_LINK])
-    gx, gy, gw = f(fp[_F_GAINS]), f(fp[_F_GAINS + 1]), f(fp[_F_GAINS + 2])
-    M = np.zeros((5, 5))
-    m = np.zeros(5)
-    if predict:
-        th = st[2]
-        if abs(th) > 2 * math.pi:  # (DQCTSim._wrap, in float32)
-            th = f(math.atan2(f(math.sin(th)), f(math.cos(th))))
-        A = np.zeros((2, 2, 5))
-        bvec = np.zeros((2, 2))
-        E = np.empty((2, 2))  # columns e, e⊥
-        half = f(0.5 * fp[_F_LINK])
-        one_x, one_y = f(1.0 - gx), f(1.0 - gy)
-        for k in range(2):
-            psi = st[3 + k]
-            if abs(psi) > 2 * math.pi:
-                psi = f(math.atan2(f(math.sin(psi)), f(math.cos(psi))))
-            rel = f(psi - th)
-            rp = f(rel + f(math.pi / 2))
-            E[0, 0], E[1, 0] = f(math.cos(rel)), f(math.sin(rel))
-            E[0, 1], E[1, 1] = f(math.cos(rp)), f(math.sin(rp))
-            Gam = np.empty((2, 2))  # E diag(g) Eᵀ
-            for i in range(2):
-                for j in range(2):
-                    Gam[i, j] = f(f(f(E[i, 0] * gx) * E[j, 0]) + f(f(E[i, 1] * gy) * E[j, 1]))
-            dk = f(half if k == 0 else -half)  # D_k = [[1, 0, 0, 0, 0], [0, 1, ±L/2, 0, 0]]
-            for i in range(2):
-                A[k, i, 0] = Gam[i, 0]
-                A[k, i, 1] = Gam[i, 1]
-                A[k, i, 2] = f(Gam[i, 1] * dk)
-            a0, a1 = f(one_x * u[k, 0]), f(one_y * u[k, 1])
-            for i in range(2):
-                bvec[k, i] = f(f(E[i, 0] * a0) + f(E[i, 1] * a1))
-        for c in range(5):
-            M[0, c] = f(0.5 * f(A[0, 0, c] + A[1, 0, c]))
-            M[1, c] = f(0.5 * f(A[0, 1, c] + A[1, 1, c]))
-            M[2, c] = f(f(A[0, 1, c] - A[1, 1, c]) / L)
-        m[0] = f(0.5 * f(bvec[0, 0] + bvec[1, 0]))
-        m[1] = f(0.5 * f(bvec[0, 1] + bvec[1, 1]))
-        m[2] = f(f(bvec[0, 1] - bvec[1, 1]) / L)
-        M[3, 3] = gw
-        M[4, 4] = gw
-        one_w = f(1.0 - fp[_F_GAINS + 2])
-        m[3] = f(one_w * u[0, 2])
-        m[4] = f(one_w * u[1, 2])
-    margin = f(margin_rhs)
-    row = np.empty(5)
-    for r in range(N_VELOCITY_ROWS, G.shape[0]):
-        binding = False
-        for c in range(5):
-            binding = binding or G[r, c] != 0.0
-        if not binding:
-            continue
-        hr = np.float64(h[r])
-        if predict:
-            acc = 0.0
-            for c in range(5):
-                acc = f(acc + f(np.float64(G[r, c]) * m[c]))
-            hr = f(hr - acc)
-            for j in range(5):
-                acc = 0.0
-                for c in range(5):
-                    acc = f(acc + f(np.float64(G[r, c]) * M[c, j]))
-                row[j] = acc
-            for j in range(5):
-                G[r, j] = row[j]
-        if margin_rhs > 0.0:
-            hr = f(hr - margin)
-        h[r] = hr
 
 
 @njit(cache=True)
@@ -169,7 +86,8 @@ def _prepare(state, last_cmd, velocity, index, frames, corners, wall_mask, goal,
     margin_rhs = fp[_F_MARGIN_RHS]
     if want_ctx and (predict or margin_rhs > 0.0):
         for b in range(B):
-            _robust_rows(state[b], velocity[b], G[b], h[b], fp, predict, margin_rhs)
+            robust_rows_env(state[b], velocity[b], G[b], h[b], fp[_F_LINK], fp[_F_GAINS],
+                            fp[_F_GAINS + 1], fp[_F_GAINS + 2], predict, margin_rhs)
     if want_ctx and ip[_I_RATE] != 0:  # command-rate rows (blct.lower.robust_kernels)
         for b in range(B):
             rate_rows_env(G[b], h[b], velocity[b], fp[_F_LINK], fp[_F_RATE],

@@ -73,8 +73,10 @@ from collections.abc import Mapping
 import torch
 from torch import Tensor
 
+from bilevel._numba import Kernel
 from blct.config import SimParams
 from blct.lower.rows import N_VELOCITY_ROWS
+from blct.model.compiled import kernel_applies
 from blct.model.kinematics import robot_velocity_matrix, unit
 
 
@@ -266,13 +268,28 @@ def rate_bounds(Gv: Tensor, hv: Tensor, u: Tensor, params: SimParams) -> Tensor:
     return torch.cat([tight, h64[:, 12:]], 1).to(hv.dtype)
 
 
+def _rate_bounds(Gv: Tensor, hv: Tensor, u: Tensor, params: SimParams,
+                 kernel: Kernel) -> Tensor:
+    if not kernel_applies(kernel, Gv, hv, u):
+        return rate_bounds(Gv, hv, u, params)
+    from blct.lower.robust_kernels import rate_rows_batch
+
+    out = hv.detach().clone().contiguous()
+    rate_rows_batch(Gv.detach().contiguous().numpy(), out.numpy(),
+                    u.detach().to(hv.dtype).contiguous().numpy(), params.team.link_length,
+                    *rate_steps(params))
+    return out
+
+
 def adjust_context(context: Mapping[str, Tensor], state: Tensor, u: Tensor,
-                   params: SimParams) -> dict[str, Tensor]:
+                   params: SimParams, kernel: Kernel = "torch") -> dict[str, Tensor]:
     """The context with its barrier rows (``G``, ``h`` from ``N_VELOCITY_ROWS``) written for the
     executed command (``lower.predict_lag``) and tightened by the tube (``lower.tube``), and
     its velocity rows tightened by the command-rate rows (``lower.rate_rows``);
     ``state (N, 5)`` the poses the rows are for, ``u (N, 2, 3)`` the robots' lag states.
-    Returns a copy of ``context`` when none applies."""
+    Returns a copy of ``context`` when none applies. ``kernel``: the rate rows by the
+    compiled kernel (:func:`blct.lower.robust_kernels.rate_rows_batch`, equal bit for bit;
+    the simulator's compiled path) where :func:`blct.model.compiled.kernel_applies`."""
     if not active(params):
         return dict(context)
     G, h = context["G"], context["h"]
@@ -299,7 +316,7 @@ def adjust_context(context: Mapping[str, Tensor], state: Tensor, u: Tensor,
     hb = torch.where(binding, hb, h[:, N_VELOCITY_ROWS:])
     hv = h[:, :N_VELOCITY_ROWS]
     if params.lower.rate_rows:
-        hv = rate_bounds(G[:, :N_VELOCITY_ROWS], hv, u, params)
+        hv = _rate_bounds(G[:, :N_VELOCITY_ROWS], hv, u, params, kernel)
     out = dict(context)
     out["G"] = torch.cat([G[:, :N_VELOCITY_ROWS], Gb], 1)
     out["h"] = torch.cat([hv, hb], 1)

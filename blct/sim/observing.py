@@ -10,6 +10,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
+from bilevel._numba import Kernel
 from blct.lower import robust as robust_lower
 from blct.lower.qp import constraint_rows
 from blct.model.geometry import box_box_signed_distance
@@ -64,7 +65,12 @@ class Observing(Dynamics):
         if self.context_kind != "qp" or not robust_lower.active(self.params):
             return context
         return robust_lower.adjust_context(context, self._wrapped(), self.robot_velocity(),
-                                           self.params)
+                                           self.params, kernel=self._robust_kernel)
+
+    @property
+    def _robust_kernel(self) -> Kernel:
+        """The compiled path's kernels for the robust rows that have one (the rate rows)."""
+        return "numba" if self._world is not None else "torch"
 
     def _context_rows(self, st: Tensor, walls: Tensor, mask: Tensor) -> dict[str, Tensor]:
         """The torch context (nls, or the qp reference path) of poses ``st`` (wrapped)."""
@@ -243,7 +249,8 @@ class Observing(Dynamics):
             context = self._context_rows(st, walls, mask)
         if robust:
             assert robot_velocity is not None  # (required above)
-            context = robust_lower.adjust_context(context, st, robot_velocity, self.params)
+            context = robust_lower.adjust_context(context, st, robot_velocity, self.params,
+                                                  kernel=self._robust_kernel)
         assert obs is not None
         return obs, context
 
