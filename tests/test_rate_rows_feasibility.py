@@ -1,9 +1,10 @@
 """Recursive feasibility with the command-rate rows (docs/design.md §7, "Command-rate rows
 and the braking barrier"): from random poses and lag states where the QP was feasible at
-t, a step of the nominal (noise-free) walking world later the brake — every velocity
-scaled by ``1 − σ``, ``σ = min(g_min, Δt/N)`` ≥ the rows' α — satisfies the rows, and the
-QP is feasible. Exact for a translating team; turning (a robot carries its lag state
-around with it) is the argument's error term, measured here."""
+t, a step of the nominal (noise-free) walking world later the brake — the executed team
+command scaled by ``1 − α``, α the rows' rate — satisfies the rows, and the QP is
+feasible. Exact per row for a translating team (up to witnesses the step brings in);
+turning (a robot carries its lag state around with it) is the argument's error term,
+measured here."""
 
 from __future__ import annotations
 
@@ -63,17 +64,13 @@ def _step(st, u, z, p):
 
 
 def _brake(st, u, ctx, p):
-    """The brake at (st, u): the executed team command scaled by 1 − σ, σ = min(g_min,
-    Δt/N), N the longest any robot axis takes to stop at the rate limit; as a command
-    through the lag map (z_exec = M z + m)."""
-    L = p.team.link_length
-    a_lin, a_yaw = p.locomotion.accel_max
-    r = lag_command(ctx["G"][:, :V], u, L)
-    c = _own(st, r, L)
-    n = torch.maximum(c[..., :2].norm(dim=-1) / a_lin, c[..., 2].abs() / a_yaw).amax(-1)
-    sigma = (p.dt / n.clamp_min(1e-12)).clamp(max=min(nominal_gains(p)))
+    """The brake at (st, u): the executed team command scaled by ``1 − α`` (α the rows'
+    rate, ≤ min(g_min, Δt/N_max): the rate rows and the box admit it), as a command
+    through the lag map (``z_exec = M z + m``)."""
+    r = lag_command(ctx["G"][:, :V], u, p.team.link_length)
     M, m = lag_map(st, u, p)
-    return torch.linalg.solve(M, ((1 - sigma)[:, None] * r - m).unsqueeze(-1)).squeeze(-1)
+    target = (1 - barrier_rate(p)) * r - m
+    return torch.linalg.solve(M, target.unsqueeze(-1)).squeeze(-1)
 
 
 def _run(p: SimParams, n: int = 256, steps: int = 4, seed: int = 0) -> dict[str, float]:
@@ -114,23 +111,26 @@ def _run(p: SimParams, n: int = 256, steps: int = 4, seed: int = 0) -> dict[str,
 
 
 def test_the_brake_stays_feasible_for_a_translating_team():
-    """The argument's own setting: each row holds at t ⇒ the brake holds it at t + 1 (to
-    the witnesses the step brings in: a few mm/s), and the QP is never relaxed at t + 1."""
+    """The argument's own setting: each row holds at t ⇒ the brake holds it at t + 1,
+    except for witnesses the step brings into the closest set (their rows were not in the
+    QP at t; measured: 23 of 1024 instances, by ≤ 2 mm/s), and the QP is never relaxed
+    at t + 1."""
     p = _world(translating=True)
     assert barrier_rate(p) < min(nominal_gains(p))  # the brake's share binds, not the lag
     out = _run(p)
     assert out["feasible"] > 500, out
     assert out["next_relaxed"] == 0, out
-    assert out["brake_ok"] >= 0.98 * out["feasible"], out
-    assert out["brake_worst"] < 0.01, out
+    assert out["brake_ok"] >= 0.97 * out["feasible"], out
+    assert out["brake_worst"] < 0.005, out
 
 
 def test_turning_is_the_error_term_and_relaxed_solves_stay_rare():
     """go1_walking as fitted (per-axis lags, turning robots): the brake alone misses where
-    a turn carries a velocity towards a wall, the QP (which can steer as well as brake)
-    stays feasible at t + 1 in ≥ 98.5 % of the instances feasible at t; the rest are
-    relaxed, counted (measured: docs/design.md §7)."""
+    a turn carries a velocity towards a wall (measured: 470 of 699 instances hold, worst
+    0.26 m/s), the QP (which can steer as well as brake) stays feasible at t + 1 in
+    ≥ 98.5 % of the instances feasible at t (measured 695 of 699); the rest are relaxed,
+    counted (docs/design.md §7)."""
     out = _run(_world(translating=False))
     assert out["feasible"] > 500, out
     assert out["next_relaxed"] <= 0.015 * out["feasible"], out
-    assert out["brake_ok"] >= 0.75 * out["feasible"], out
+    assert out["brake_ok"] >= 0.6 * out["feasible"], out

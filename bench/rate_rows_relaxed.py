@@ -1,0 +1,88 @@
+"""The share of relaxed (infeasible) lower-level QPs with the command-rate rows
+(``sim.lower.rate_rows``) on and off, in the walking-calibrated kinematic world
+(``locomotion=go1_walking``, its noise, drift, bias and sway on), under a scripted driver:
+no trained policy, the desired command is the observation's geodesic-descent direction at
+full forward speed plus ``--noise`` · N(0, 1) · the command limits (a "random policy"
+with a goal), through the QP (native layer, as training and evaluation solve it).
+
+Per configuration and scenario: QP solves, relaxed share, episodes ended by collision,
+by success, and the smallest clearance. Both configurations run from the same seeds.
+
+    .venv/bin/python bench/rate_rows_relaxed.py                       # 3 scenarios, 32 × 150
+    .venv/bin/python bench/rate_rows_relaxed.py --instances 16 --steps 100 --scenarios left
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import math
+
+import torch
+
+from bilevel import QPLayer
+from blct import scenarios
+from blct.config import SimParams
+from blct.lower.qp import DQCTLowerLevel
+from blct.lower.robust import barrier_rate
+from blct.model.locomotion import preset
+from blct.sim import observation as obs_layout
+from blct.sim.simulator import DQCTSim
+
+
+def run(params: SimParams, scenario: str, instances: int, steps: int, noise: float,
+        seed: int) -> dict[str, float]:
+    layouts = scenarios.test_set(scenario)[:instances]
+    sim = DQCTSim(scenarios.stack(layouts), len(layouts), params, seed=seed,
+                  fixed_assignment=True)
+    obs, ctx = sim.reset(seed=seed)
+    builder, layer = DQCTLowerLevel(params, torch.float32), QPLayer("native", "detached")
+    g = torch.Generator().manual_seed(seed)
+    scale = sim.action_scale
+    out = {"solves": 0, "relaxed": 0, "failed": 0, "collisions": 0, "successes": 0,
+           "min_clearance": math.inf}
+    for _ in range(steps):
+        y = torch.zeros(len(layouts), 5)
+        y[:, :2] = obs[:, obs_layout.DESCENT] * params.team.vx_max
+        y = y + noise * torch.randn(y.shape, generator=g) * scale
+        z, info = layer(builder(y, ctx))
+        out["solves"] += len(layouts)
+        out["relaxed"] += int((info.status == 1).sum())
+        out["failed"] += int((info.status == 2).sum())
+        obs, _, term, trunc, ctx, step_info = sim.step(z)
+        m = step_info.get("episode_metrics")
+        if m is not None:
+            ended = term | trunc
+            out["collisions"] += int((m["collision"].bool() & ended).sum())
+            out["successes"] += int((m["success"].bool() & ended).sum())
+        out["min_clearance"] = min(out["min_clearance"], float(sim.clearance().min()))
+    out["relaxed_share"] = out["relaxed"] / out["solves"]
+    return out
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--scenarios", nargs="+", default=["left", "forward", "right"])
+    ap.add_argument("--instances", type=int, default=32)
+    ap.add_argument("--steps", type=int, default=150)
+    ap.add_argument("--noise", type=float, default=0.3)
+    ap.add_argument("--seed", type=int, default=0)
+    args = ap.parse_args()
+    base = SimParams(locomotion=preset("go1_walking"))
+    rows = {}
+    for name, on in (("rate_rows=false", False), ("rate_rows=true", True)):
+        p = dataclasses.replace(base, lower=dataclasses.replace(base.lower, rate_rows=on))
+        for s in args.scenarios:
+            r = run(p, s, args.instances, args.steps, args.noise, args.seed)
+            rows[f"{name} {s}"] = r
+            print(f"{name:16s} {s:8s} alpha={barrier_rate(p):.3f} solves={r['solves']} "
+                  f"relaxed={r['relaxed']} ({100 * r['relaxed_share']:.2f} %) "
+                  f"failed={r['failed']} collisions={r['collisions']} "
+                  f"successes={r['successes']} min_clearance={r['min_clearance']:.3f} m",
+                  flush=True)
+    print(json.dumps(rows, indent=1))
+
+
+if __name__ == "__main__":
+    main()
