@@ -6,7 +6,9 @@ full forward speed plus ``--noise`` · N(0, 1) · the command limits (a "random 
 with a goal), through the QP (native layer, as training and evaluation solve it).
 
 Per configuration and scenario: QP solves, relaxed share, episodes ended by collision,
-by success, and the smallest clearance. Both configurations run from the same seeds.
+by success, and the smallest clearance. Configurations: today's lower level
+(``walls_per_body`` 2), the same with 6 walls' worth of witness rows (what the rate rows
+need, ``blct.config.RATE_ROWS_WALLS``) and the rate rows; all from the same seeds.
 
     .venv/bin/python bench/rate_rows_relaxed.py                       # 3 scenarios, 32 × 150
     .venv/bin/python bench/rate_rows_relaxed.py --instances 16 --steps 100 --scenarios left
@@ -71,12 +73,15 @@ def main() -> None:
     args = ap.parse_args()
     base = SimParams(locomotion=preset("go1_walking"))
     rows = {}
-    for name, on in (("rate_rows=false", False), ("rate_rows=true", True)):
-        p = dataclasses.replace(base, lower=dataclasses.replace(base.lower, rate_rows=on))
+    configs = (("rate_rows=false K=2", False, 2), ("rate_rows=false K=6", False, 6),
+               ("rate_rows=true K=6", True, 6))
+    for name, on, walls in configs:
+        p = dataclasses.replace(base, lower=dataclasses.replace(
+            base.lower, rate_rows=on, walls_per_body=walls))
         for s in args.scenarios:
             r = run(p, s, args.instances, args.steps, args.noise, args.seed)
             rows[f"{name} {s}"] = r
-            print(f"{name:16s} {s:8s} alpha={barrier_rate(p):.3f} solves={r['solves']} "
+            print(f"{name:20s} {s:8s} alpha={barrier_rate(p):.3f} solves={r['solves']} "
                   f"relaxed={r['relaxed']} ({100 * r['relaxed_share']:.2f} %) "
                   f"failed={r['failed']} collisions={r['collisions']} "
                   f"successes={r['successes']} min_clearance={r['min_clearance']:.3f} m",

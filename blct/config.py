@@ -79,6 +79,13 @@ class TeamParams:
         return self.link_length + self.robot_length
 
 
+#: the fewest ``walls_per_body`` the command-rate rows run with: with their small barrier
+#: rate a wall ahead needs a row from far away, and 2 walls' worth of the closest pairs
+#: (the side walls of a corridor) left it out (go1_walking, forward, noise free, a
+#: scripted driver: relaxed QPs 3.6 % with 2, 0.6 % with 4, 0 with 6)
+RATE_ROWS_WALLS = 6
+
+
 @dataclass(frozen=True)
 class LowerParams:
     """The DQCT lower-level QP (docs/design.md §4.2)."""
@@ -138,6 +145,13 @@ class LowerParams:
             raise ValueError(
                 f"LowerParams.walls_per_body must be a positive int, got {self.walls_per_body!r}"
             )
+        if self.rate_rows and self.walls_per_body < RATE_ROWS_WALLS:
+            raise ValueError(
+                f"LowerParams.rate_rows needs walls_per_body ≥ {RATE_ROWS_WALLS} (got "
+                f"{self.walls_per_body}): its braking barrier rate is small, so a wall far "
+                "ahead must have a row before the team is too fast to stop for it "
+                "(docs/design.md §7); set sim.lower.walls_per_body="
+                f"{RATE_ROWS_WALLS}")
 
 
 @dataclass(frozen=True)

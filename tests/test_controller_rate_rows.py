@@ -13,7 +13,7 @@ from tests.controller_cases import make_checkpoint, training_path
 
 TOL = 1e-6
 RATE = ["locomotion=go1_walking", "sim.lower.predict_lag=true", "sim.lower.tube=1.0",
-        "sim.lower.rate_rows=true"]
+        "sim.lower.rate_rows=true", "sim.lower.walls_per_body=6"]
 
 
 @pytest.fixture(scope="module")

@@ -12,7 +12,7 @@ import torch
 
 from bilevel import QPLayer
 from blct import scenarios
-from blct.config import LowerParams, SimParams
+from blct.config import RATE_ROWS_WALLS, LowerParams, SimParams
 from blct.lower.qp import DQCTLowerLevel, constraint_rows
 from blct.lower.robust import (
     adjust_context,
@@ -41,7 +41,8 @@ WALKING = preset("go1_walking")
 
 
 def _params(loco=WALKING, **lower) -> SimParams:
-    return SimParams(locomotion=loco, lower=LowerParams(**{"rate_rows": True, **lower}))
+    lower = {"rate_rows": True, "walls_per_body": RATE_ROWS_WALLS, **lower}
+    return SimParams(locomotion=loco, lower=LowerParams(**lower))
 
 
 def _poses(n: int = 96, seed: int = 0, scenario: str = "forward"):
@@ -250,6 +251,8 @@ def test_bad_values_are_refused_by_name():
         LowerParams(rate_yaw=float("nan"))
     with pytest.raises(ValueError, match="rate_rows"):
         LowerParams(rate_rows=1)
+    with pytest.raises(ValueError, match="rate_rows needs walls_per_body"):
+        LowerParams(rate_rows=True)
     # the ideal world has no acceleration limit to take: the rows need one given
     ideal = _params(preset("ideal"))
     with pytest.raises(ValueError, match="rate_rows needs positive rate limits"):

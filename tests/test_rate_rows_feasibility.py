@@ -14,7 +14,7 @@ import torch
 
 from bilevel import QPLayer
 from blct import scenarios
-from blct.config import LowerParams, SimParams, TeamParams
+from blct.config import RATE_ROWS_WALLS, LowerParams, SimParams, TeamParams
 from blct.lower.qp import DQCTLowerLevel, constraint_rows
 from blct.lower.robust import adjust_context, barrier_rate, lag_command, lag_map, nominal_gains
 from blct.lower.rows import N_VELOCITY_ROWS as V
@@ -34,14 +34,20 @@ NOMINAL = dataclasses.replace(preset("go1_walking"), noise=(0.0, 0.0, 0.0),
 
 
 def _world(translating: bool) -> SimParams:
-    """go1_walking, noise free, rate rows on; ``translating``: yaw-rate limits ~0 and one
-    lag on both linear axes (the argument's setting: frames do not turn, lag states stay
-    one rigid team command)."""
+    """go1_walking, noise free, rate rows on; ``translating``: the argument's own setting —
+    yaw-rate limits ~0 and one lag on both linear axes (frames do not turn, lag states
+    stay one rigid team command), and the locomotion model without its norm limit on the
+    linear change (the rate rows bound each axis by a·Δt, a diagonal change up to √2·a·Δt
+    in norm, which that limit would shorten: the step then differs from the predicted),
+    the rows' limits given as go1_walking's."""
+    lower = {"rate_rows": True, "walls_per_body": RATE_ROWS_WALLS}
     if not translating:
-        return SimParams(locomotion=NOMINAL, lower=LowerParams(rate_rows=True))
-    loco = dataclasses.replace(NOMINAL, tau=(0.30, 0.30, 0.08))
+        return SimParams(locomotion=NOMINAL, lower=LowerParams(**lower))
+    a_lin, a_yaw = NOMINAL.accel_max
+    loco = dataclasses.replace(NOMINAL, tau=(0.30, 0.30, 0.08), accel_max=(0.0, 0.0))
     return SimParams(locomotion=loco, team=TeamParams(omega_max=1e-6),
-                     lower=LowerParams(rate_rows=True, omega_payload_max=1e-6))
+                     lower=LowerParams(**lower, omega_payload_max=1e-6, rate_linear=a_lin,
+                                       rate_yaw=a_yaw))
 
 
 def _own(st, z, L):
@@ -51,9 +57,10 @@ def _own(st, z, L):
 def _step(st, u, z, p):
     """One nominal step of the locomotion model (blct.model.locomotion): the lag closes
     the share g per own-frame axis, the linear change limited to a_lin·Δt in norm, the
-    yaw rate's to a_yaw·Δt; the payload twist fitted to the robots' velocities."""
+    yaw rate's to a_yaw·Δt (0: unlimited); the payload twist fitted to the robots'
+    velocities."""
     L = p.team.link_length
-    a_lin, a_yaw = p.locomotion.accel_max
+    a_lin, a_yaw = (a if a > 0 else float("inf") for a in p.locomotion.accel_max)
     d = st.new_tensor(nominal_gains(p)) * (_own(st, z, L) - u)
     norm = d[..., :2].norm(dim=-1, keepdim=True).clamp_min(1e-12)
     d = torch.cat([d[..., :2] * (a_lin * p.dt / norm).clamp(max=1.0),
@@ -111,26 +118,26 @@ def _run(p: SimParams, n: int = 256, steps: int = 4, seed: int = 0) -> dict[str,
 
 
 def test_the_brake_stays_feasible_for_a_translating_team():
-    """The argument's own setting: each row holds at t ⇒ the brake holds it at t + 1,
-    except for witnesses the step brings into the closest set (their rows were not in the
-    QP at t; measured: 23 of 1024 instances, by ≤ 2 mm/s), and the QP is never relaxed
-    at t + 1."""
+    """The argument's own setting: each row holds at t ⇒ the brake holds every row at
+    t + 1 (to rounding), and the QP is never relaxed at t + 1. (With the model's norm
+    limit on, the brake misses 23 of 1024 instances by ≤ 2 mm/s, docs/design.md §7.)"""
     p = _world(translating=True)
     assert barrier_rate(p) < min(nominal_gains(p))  # the brake's share binds, not the lag
     out = _run(p)
     assert out["feasible"] > 500, out
     assert out["next_relaxed"] == 0, out
-    assert out["brake_ok"] >= 0.97 * out["feasible"], out
-    assert out["brake_worst"] < 0.005, out
+    assert out["brake_ok"] == out["feasible"], out
+    assert out["brake_worst"] < 1e-6, out
 
 
 def test_turning_is_the_error_term_and_relaxed_solves_stay_rare():
-    """go1_walking as fitted (per-axis lags, turning robots): the brake alone misses where
-    a turn carries a velocity towards a wall (measured: 470 of 699 instances hold, worst
-    0.26 m/s), the QP (which can steer as well as brake) stays feasible at t + 1 in
-    ≥ 98.5 % of the instances feasible at t (measured 695 of 699); the rest are relaxed,
-    counted (docs/design.md §7)."""
+    """go1_walking as fitted (per-axis lags, turning robots, the model's norm limit): the
+    brake alone misses where a turn carries a velocity towards a wall (measured: 476 of
+    698 instances hold, worst 4.6 cm/s), the QP (which can steer as well as brake) stays
+    feasible at t + 1 (measured: all 698); relaxed solves would be counted here
+    (docs/design.md §7)."""
     out = _run(_world(translating=False))
     assert out["feasible"] > 500, out
-    assert out["next_relaxed"] <= 0.015 * out["feasible"], out
+    assert out["next_relaxed"] <= 0.005 * out["feasible"], out
     assert out["brake_ok"] >= 0.6 * out["feasible"], out
+    assert out["brake_worst"] < 0.1, out
