@@ -33,7 +33,7 @@ import torch
 
 from bilevel import FAILED, RELAXED, SOLVED, QPLayer
 from blct import scenarios
-from blct.config import SimParams
+from blct.config import RATE_ROWS_WALLS, LowerParams, SimParams
 from blct.envs.helpers import _RecordingSim
 from blct.lower.qp import (
     DQCTLowerLevel,
@@ -485,3 +485,35 @@ def test_free_poses_stay_collision_free_long(scenario):
                 n_hard=30)
     assert r["steps"] >= 100_000
     _assert_safe(r)
+
+
+#: the command-rate rows (blct.lower.robust) in the ideal world, go1_walking's limits
+RATE = SimParams(lower=LowerParams(rate_rows=True, walls_per_body=RATE_ROWS_WALLS,
+                                   rate_linear=0.75, rate_yaw=2.0))
+
+
+def _assert_collision_free(r: dict) -> None:
+    """No step ends in a wall (shapely and the simulator), solved or relaxed. With the
+    rate rows a turning team can leave a QP barely infeasible (docs/design.md §7): those
+    are relaxed (or, where the native ℓ1 relaxation does not certify, failed) and counted,
+    not asserted away."""
+    assert r["collisions"] == 0 and r["sim_collisions"] == 0, r
+    assert r["min_clearance"] > 0.0, r
+    assert r["relaxed"] + r["failed"] <= 0.005 * r["steps"], r
+
+
+@pytest.mark.parametrize("scenario", scenarios.SCENARIOS)
+def test_free_poses_stay_collision_free_with_rate_rows(scenario):
+    r = rollout(scenario, n_envs=128, segments=3, seg_len=8, seed=1, params=RATE)
+    assert r["steps"] >= 3000
+    _assert_collision_free(r)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("scenario", scenarios.SCENARIOS)
+def test_free_poses_stay_collision_free_with_rate_rows_long(scenario):
+    """Measured (seed 7, 102,400 steps each, left / forward / right): 0 collisions;
+    relaxed 9 / 169 / 12, failed 2 / 14 / 4."""
+    r = rollout(scenario, n_envs=512, segments=20, seg_len=10, seed=7, params=RATE)
+    assert r["steps"] >= 100_000
+    _assert_collision_free(r)
