@@ -23,6 +23,7 @@ from blct.lower.robust import (
     rate_bounds,
     rate_limits,
     rate_reference,
+    rate_rows_on,
     rate_steps,
 )
 from blct.lower.robust_kernels import rate_rows_batch
@@ -253,13 +254,23 @@ def test_bad_values_are_refused_by_name():
         LowerParams(rate_rows=1)
     with pytest.raises(ValueError, match="rate_rows needs walls_per_body"):
         LowerParams(rate_rows=True)
-    # the ideal world has no acceleration limit to take: the rows need one given
+    # the ideal world has no acceleration limit to take: no rows (bit for bit the plain
+    # context, α unchanged) unless limits are given; one axis given limits that one only
+    st, walls, mask, u, _ = _poses(32)
     ideal = _params(preset("ideal"))
-    with pytest.raises(ValueError, match="rate_rows needs positive rate limits"):
-        rate_limits(ideal)
+    assert rate_limits(ideal) == (0.0, 0.0) and not rate_rows_on(ideal)
+    assert barrier_rate(ideal) == ideal.lower.alpha
+    plain = constraint_rows(st, walls, mask, ideal)
+    got = adjust_context(plain, st, u, ideal)
+    assert torch.equal(got["h"], plain["h"]) and torch.equal(got["G"], plain["G"])
     given = _params(preset("ideal"), rate_linear=1.0, rate_yaw=1.5)
     assert rate_limits(given) == (1.0, 1.5)
     assert rate_steps(given) == pytest.approx((0.1, 0.1, 0.15))  # no lag: δ = a·Δt
+    yaw_only = _params(preset("ideal"), rate_yaw=1.5)
+    assert rate_steps(yaw_only)[:2] == (float("inf"), float("inf"))
+    assert brake_rate(yaw_only) == pytest.approx(yaw_only.dt * 1.5 / yaw_only.team.omega_max)
+    h = adjust_context(plain, st, u, yaw_only)["h"]
+    assert torch.equal(h[:, :8], plain["h"][:, :8]) and bool((h[:, 8:12] < 1.0).any())
     # a randomised preset takes its gentlest draw
     go1 = _params(preset("go1"))
     r = preset("go1").randomize

@@ -157,7 +157,8 @@ class Controller:
         margin = robust_lower.tube_margin(params) if robust else 0.0
         fp[_F_MARGIN_RHS] = alpha * margin / params.dt if margin > 0 else 0.0
         fp[_F_LINK] = team.link_length
-        if low.rate_rows:
+        rate = robust_lower.rate_rows_on(params)
+        if rate:
             fp[_F_RATE:_F_RATE + 3] = robust_lower.rate_steps(params)
         fp[_F_CLIP] = clip_obs
         # The objective as the training-time builder forms it (float32 W, Q = WᵀW)
@@ -173,7 +174,7 @@ class Controller:
         ip[_I_PREDICT] = int(predict)
         ip[_I_NORM] = int(obs_rms is not None)
         ip[_I_QP] = int(self.uses_qp)
-        ip[_I_RATE] = int(low.rate_rows)
+        ip[_I_RATE] = int(rate)
         ip[_I_LAYERS] = len(sizes) - 1
         ip[_I_SIZES:] = sizes
         self.ip = ip

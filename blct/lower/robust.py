@@ -83,7 +83,7 @@ from blct.model.kinematics import robot_velocity_matrix, unit
 def active(params: SimParams) -> bool:
     """Whether :func:`adjust_context` changes anything for these parameters."""
     low = params.lower
-    return bool((low.predict_lag and _has_lag(params)) or low.rate_rows
+    return bool((low.predict_lag and _has_lag(params)) or rate_rows_on(params)
                 or tube_margin(params) > 0 or braking_deceleration(params) > 0)
 
 
@@ -124,36 +124,44 @@ def barrier_rate(params: SimParams) -> float:
     alpha = params.lower.alpha
     if params.lower.lag_rate and _has_lag(params):
         alpha = min(alpha, *nominal_gains(params))
-    if params.lower.rate_rows:
+    if rate_rows_on(params):
         alpha = min(alpha, brake_rate(params))
     return alpha
+
+
+def rate_rows_on(params: SimParams) -> bool:
+    """Whether the command-rate rows are written: ``lower.rate_rows`` and a rate limit on
+    some axis (:func:`rate_limits`; in the ideal world, without limits given, none: the
+    rows are a no-op there, like the rest of the robust lower level)."""
+    return params.lower.rate_rows and max(rate_limits(params)) > 0
 
 
 def rate_limits(params: SimParams) -> tuple[float, float]:
     """``(a_lin, a_yaw)`` (m/s² per own-frame linear axis, rad/s²) of the command-rate rows:
     ``lower.rate_linear`` / ``lower.rate_yaw``, each 0 meaning the world preset's
-    ``locomotion.accel_max`` at its gentlest randomised draw ``a·(1 − r)``. Raises when the
-    rows are on and a limit is 0 (the ideal preset has none: give one)."""
+    ``locomotion.accel_max`` at its gentlest randomised draw ``a·(1 − r)``; 0 in the end
+    means that axis is not rate-limited (the ideal preset has no limits: the rows vanish
+    there unless given, so a policy judged in the ideal world is judged without them)."""
     low, loco = params.lower, params.locomotion
     shrink = 1.0 - loco.randomize
     a_lin = low.rate_linear if low.rate_linear > 0 else loco.accel_max[0] * shrink
     a_yaw = low.rate_yaw if low.rate_yaw > 0 else loco.accel_max[1] * shrink
-    if low.rate_rows and not (a_lin > 0 and a_yaw > 0):
-        raise ValueError(
-            "sim.lower.rate_rows needs positive rate limits: set sim.lower.rate_linear and "
-            "sim.lower.rate_yaw, or use a locomotion preset with accel_max (e.g. "
-            f"locomotion=go1_walking); got linear {a_lin}, yaw {a_yaw}")
     return a_lin, a_yaw
 
 
 def rate_steps(params: SimParams) -> tuple[float, float, float]:
     """``δ = a·Δt/g`` per own-frame axis (v_x, v_y, ω): how far a robot's command may lead
     the team command of its lag state so that the executed velocity, which closes the
-    share ``g`` of the gap a step (:func:`nominal_gains`), changes by at most ``a·Δt``."""
+    share ``g`` of the gap a step (:func:`nominal_gains`), changes by at most ``a·Δt``;
+    ``inf`` on an axis without a limit."""
     a_lin, a_yaw = rate_limits(params)
     gx, gy, gw = nominal_gains(params) if _has_lag(params) else (1.0, 1.0, 1.0)
     dt = params.dt
-    return a_lin * dt / gx, a_lin * dt / gy, a_yaw * dt / gw
+
+    def step(a: float, g: float) -> float:
+        return a * dt / g if a > 0 else math.inf
+
+    return step(a_lin, gx), step(a_lin, gy), step(a_yaw, gw)
 
 
 def brake_rate(params: SimParams) -> float:
@@ -169,8 +177,9 @@ def brake_rate(params: SimParams) -> float:
     0.084 in go1_walking (a 0.75 m/s², 2 rad/s²; N_max = 1.19 s, the forward axis)."""
     a_lin, a_yaw = rate_limits(params)
     team = params.team
-    n_max = max(math.hypot(team.vx_max, team.vy_max) / a_lin, team.omega_max / a_yaw)
-    return min(1.0, params.dt / n_max)
+    n_max = max(math.hypot(team.vx_max, team.vy_max) / a_lin if a_lin > 0 else 0.0,
+                team.omega_max / a_yaw if a_yaw > 0 else 0.0)  # (an unlimited axis: 0)
+    return min(1.0, params.dt / n_max) if n_max > 0 else 1.0
 
 
 def tube_margin(params: SimParams) -> float:
@@ -315,7 +324,7 @@ def adjust_context(context: Mapping[str, Tensor], state: Tensor, u: Tensor,
         hb = hb - tube_rhs
     hb = torch.where(binding, hb, h[:, N_VELOCITY_ROWS:])
     hv = h[:, :N_VELOCITY_ROWS]
-    if params.lower.rate_rows:
+    if rate_rows_on(params):
         hv = _rate_bounds(G[:, :N_VELOCITY_ROWS], hv, u, params, kernel)
     out = dict(context)
     out["G"] = torch.cat([G[:, :N_VELOCITY_ROWS], Gb], 1)
