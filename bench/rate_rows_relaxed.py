@@ -6,9 +6,11 @@ full forward speed plus ``--noise`` · N(0, 1) · the command limits (a "random 
 with a goal), through the QP (native layer, as training and evaluation solve it).
 
 Per configuration and scenario: QP solves, relaxed share, episodes ended by collision,
-by success, and the smallest clearance. Configurations: today's lower level
-(``walls_per_body`` 2), the same with 6 walls' worth of witness rows (what the rate rows
-need, ``blct.config.RATE_ROWS_WALLS``) and the rate rows; all from the same seeds.
+by success, the smallest clearance, and how far a robot's own-frame command (v_x, v_y, ω)
+jumps between decisions (99th percentile and maximum; the walker fell where it reversed).
+Configurations: today's lower level (``walls_per_body`` 2), the same with 6 walls' worth
+of witness rows (what the rate rows need, ``blct.config.RATE_ROWS_WALLS``) and the rate
+rows; all from the same seeds.
 
     .venv/bin/python bench/rate_rows_relaxed.py                       # 3 scenarios, 32 × 150
     .venv/bin/python bench/rate_rows_relaxed.py --instances 16 --steps 100 --scenarios left
@@ -28,6 +30,7 @@ from blct import scenarios
 from blct.config import SimParams
 from blct.lower.qp import DQCTLowerLevel
 from blct.lower.robust import barrier_rate
+from blct.model.kinematics import robot_frame_velocities
 from blct.model.locomotion import preset
 from blct.sim import observation as obs_layout
 from blct.sim.simulator import DQCTSim
@@ -44,6 +47,9 @@ def run(params: SimParams, scenario: str, instances: int, steps: int, noise: flo
     scale = sim.action_scale
     out = {"solves": 0, "relaxed": 0, "failed": 0, "collisions": 0, "successes": 0,
            "min_clearance": math.inf}
+    L = params.team.link_length
+    jumps = []  # |change| of each robot's own-frame command (v_x, v_y, ω) between decisions
+    last = None
     for _ in range(steps):
         y = torch.zeros(len(layouts), 5)
         y[:, :2] = obs[:, obs_layout.DESCENT] * params.team.vx_max
@@ -52,7 +58,11 @@ def run(params: SimParams, scenario: str, instances: int, steps: int, noise: flo
         out["solves"] += len(layouts)
         out["relaxed"] += int((info.status == 1).sum())
         out["failed"] += int((info.status == 2).sum())
+        own = torch.cat([robot_frame_velocities(sim._wrapped(), z, L), z[:, 3:5, None]], -1)
+        if last is not None:
+            jumps.append((own - last).abs().flatten(0, 1))
         obs, _, term, trunc, ctx, step_info = sim.step(z)
+        last = torch.where((term | trunc)[:, None, None], torch.zeros_like(own), own)
         m = step_info.get("episode_metrics")
         if m is not None:
             ended = term | trunc
@@ -60,7 +70,14 @@ def run(params: SimParams, scenario: str, instances: int, steps: int, noise: flo
             out["successes"] += int((m["success"].bool() & ended).sum())
         out["min_clearance"] = min(out["min_clearance"], float(sim.clearance().min()))
     out["relaxed_share"] = out["relaxed"] / out["solves"]
+    j = torch.cat(jumps)
+    out["command_jump_p99"] = torch.quantile(j, 0.99, dim=0).tolist()
+    out["command_jump_max"] = j.amax(0).tolist()
     return out
+
+
+def fmt(v: list[float]) -> str:
+    return "/".join(f"{x:.2f}" for x in v)
 
 
 def main() -> None:
@@ -84,7 +101,9 @@ def main() -> None:
             print(f"{name:20s} {s:8s} alpha={barrier_rate(p):.3f} solves={r['solves']} "
                   f"relaxed={r['relaxed']} ({100 * r['relaxed_share']:.2f} %) "
                   f"failed={r['failed']} collisions={r['collisions']} "
-                  f"successes={r['successes']} min_clearance={r['min_clearance']:.3f} m",
+                  f"successes={r['successes']} min_clearance={r['min_clearance']:.3f} m "
+                  f"command jump p99 {fmt(r['command_jump_p99'])} "
+                  f"max {fmt(r['command_jump_max'])}",
                   flush=True)
     print(json.dumps(rows, indent=1))
 

@@ -55,9 +55,14 @@ axes × 2 signs) with the normals of the 12 own-frame box rows, so they are writ
 tightening of those rows' ``h`` (the intersection of two parallel half-spaces is the
 tighter one): a context keeps its shape. With them the barrier rate is capped at a
 braking team's per-step share (:func:`barrier_rate`, :func:`brake_rate`), so that the
-brake stays feasible (recursive feasibility: docs/design.md §7, "Command-rate rows").
-The compiled twin is :func:`blct.lower.robust_kernels.rate_rows_env` (the onboard
-controller's).
+brake stays feasible (recursive feasibility: docs/design.md §7, "Command-rate rows and
+the braking barrier"); they need ``walls_per_body`` ≥ 6 (:data:`blct.config.RATE_ROWS_WALLS`).
+An axis without a limit (every axis of the ideal world, unless given) gets no row. The
+compiled twin is :func:`blct.lower.robust_kernels.rate_rows_env`, which the onboard
+controller and the simulator's compiled path call (bit for bit this module's
+:func:`rate_bounds`); the controller's barrier part is
+:func:`blct.lower.robust_kernels.robust_rows_env` (the simulator keeps this module's torch
+code for it: its results stay those of before, bit for bit).
 
 Both options are on by default; what each does to success and collisions, per world and
 split, is measured in docs/robustness.md ("Robust lower level"). About 1 % of a trained
