@@ -58,7 +58,9 @@ def run(params: SimParams, scenario: str, instances: int, steps: int, noise: flo
         out["solves"] += len(layouts)
         out["relaxed"] += int((info.status == 1).sum())
         out["failed"] += int((info.status == 2).sum())
-        own = torch.cat([robot_frame_velocities(sim._wrapped(), z, L), z[:, 3:5, None]], -1)
+        told = sim.saturate(z)  # what the robots are told (a failed solve's z is scaled)
+        own = torch.cat([robot_frame_velocities(sim._wrapped(), told, L), told[:, 3:5, None]],
+                        -1)
         if last is not None:
             jumps.append((own - last).abs().flatten(0, 1))
         obs, _, term, trunc, ctx, step_info = sim.step(z)
