@@ -91,3 +91,24 @@ def test_a_missing_checkpoint_is_trained_as_the_default_command_trains():
         assert not any(o.startswith("train.total_steps") for o in overrides)
         assert compose(overrides)["train"] == compose(["+scenario=forward"])["train"]
     assert "train.total_steps=5000" in train_overrides("rl", "left", 5000)
+
+
+def test_the_physics_tables_find_the_checkpoints_the_kinematic_table_trained(tmp_path,
+                                                                             monkeypatch):
+    """A MuJoCo Table I takes a learned method's checkpoint where ``examples/compare.py``
+    trains a missing one (``runs/compare/<s>-<mode>``), and refuses a missing one by name
+    before any episode runs (it was a traceback from the walking table)."""
+    from blct.physics.table import resolve_runs
+
+    monkeypatch.chdir(tmp_path)
+    with pytest.raises(FileNotFoundError, match="blct on left: checkpoint"):
+        resolve_runs(["astar", "blct"], ["left"], "standard", None)
+    trained = tmp_path / "runs/compare/left-detached/checkpoints/best.pt"
+    trained.parent.mkdir(parents=True)
+    trained.write_bytes(b"x")
+    _, ckpts = resolve_runs(["astar", "blct"], ["left"], "standard", None)
+    assert Path(ckpts["blct"]["left"]).resolve() == trained
+    given = tmp_path / "mine.pt"
+    given.write_bytes(b"x")
+    _, ckpts = resolve_runs(["blct"], ["left"], "standard", {"blct": {"left": str(given)}})
+    assert ckpts["blct"]["left"] == str(given)

@@ -11,7 +11,7 @@ import torch
 
 from blct.experiments.paper import MODE_OF, TRAIN_OVERRIDES
 
-__all__ = ["default_train_steps", "train_overrides", "ensure_checkpoint",
+__all__ = ["default_train_steps", "existing_checkpoint", "train_overrides", "ensure_checkpoint",
            "missing_checkpoints", "parse_checkpoint_items"]
 
 #: Where :func:`ensure_checkpoint` trains a missing checkpoint (with the default command's
@@ -41,9 +41,10 @@ def train_overrides(method: str, scenario: str, total_steps: int | None = None) 
             "threads=1"]
 
 
-def _existing(method: str, scenario: str, path: str | Path | None,
-              run_root: str | Path) -> Path | None:
-    """The checkpoint :func:`ensure_checkpoint` would use without training, if any."""
+def existing_checkpoint(method: str, scenario: str, path: str | Path | None,
+                        run_root: str | Path = RUN_ROOT) -> Path | None:
+    """The checkpoint :func:`ensure_checkpoint` would use without training, if any: ``path``
+    if it is a file, else the one an earlier comparison trained in ``run_root``."""
     if path is not None and Path(path).is_file():
         return Path(path)
     best = Path(run_root) / f"{scenario}-{MODE_OF[method]}" / "checkpoints" / "best.pt"
@@ -58,7 +59,7 @@ def missing_checkpoints(methods: Sequence[str], scenarios: Sequence[str],
     no earlier training in ``run_root``), in the order it would train them."""
     return [(m, s, Path(run_root) / f"{s}-{MODE_OF[m]}") for s in scenarios for m in methods
             if m in TRAIN_OVERRIDES
-            and _existing(m, s, checkpoints.get(m, {}).get(s), run_root) is None]
+            and existing_checkpoint(m, s, checkpoints.get(m, {}).get(s), run_root) is None]
 
 
 def ensure_checkpoint(method: str, scenario: str, path: str | Path | None,
@@ -71,7 +72,7 @@ def ensure_checkpoint(method: str, scenario: str, path: str | Path | None,
     :func:`blct.experiments.job.run_job`, so an installed package needs no ``examples/`` folder."""
     from blct.experiments.job import compose, run_job
 
-    found = _existing(method, scenario, path, run_root)
+    found = existing_checkpoint(method, scenario, path, run_root)
     if found is not None:
         return found
     run_dir = Path(run_root) / f"{scenario}-{MODE_OF[method]}"

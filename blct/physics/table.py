@@ -164,6 +164,7 @@ def resolve_runs(methods: Sequence[str], scenario_names: Sequence[str], split: s
     (:data:`blct.experiments.paper.DEFAULT_CHECKPOINTS` overridden by ``checkpoints``),
     after refusing an unknown method, scenario or split and a missing learned checkpoint
     (before any episode runs, in every physics world)."""
+    from blct.experiments.checkpoints import existing_checkpoint
     from blct.experiments.methods import LEARNED
     from blct.experiments.paper import DEFAULT_CHECKPOINTS, METHODS, _order
 
@@ -175,13 +176,21 @@ def resolve_runs(methods: Sequence[str], scenario_names: Sequence[str], split: s
     if split not in scenarios.SPLITS:
         raise ValueError(f"unknown split {split!r}; splits: {', '.join(scenarios.SPLITS)}")
     scen = _order(scenario_names)
-    ckpts = {m: {**DEFAULT_CHECKPOINTS.get(m, {}), **(checkpoints or {}).get(m, {})}
-             for m in methods}
+    ckpts: dict[str, dict[str, Any]] = {
+        m: {**DEFAULT_CHECKPOINTS.get(m, {}), **(checkpoints or {}).get(m, {})}
+        for m in methods}
     for m in methods:
         for s in scen:
-            if m in LEARNED and not Path(ckpts[m].get(s, "")).is_file():
+            if m not in LEARNED:
+                continue
+            # as the kinematic table finds them: the given path, else the run a comparison
+            # trained (runs/compare/<s>-<mode>); the physics worlds train none themselves
+            found = existing_checkpoint(m, s, ckpts[m].get(s))
+            if found is None:
                 raise FileNotFoundError(f"{m} on {s}: checkpoint {ckpts[m].get(s)!r} not "
-                                        "found; pass --checkpoints method.scenario=path")
+                                        "found; pass --checkpoints method.scenario=path "
+                                        "(or train it: python examples/compare.py)")
+            ckpts[m][s] = str(found)
     return scen, ckpts
 
 
