@@ -412,6 +412,13 @@ def test_state_dict_round_trip_continues_identically(kernel):
     sim.loco_params[5, 0, 3] = -1.0  # edited in place: refused before the step
     with pytest.raises(ValueError, match=r"loco_params of environment\(s\) \[5\]"):
         sim.step(actions[0])
+    # an absurd amplitude (a yaw drift of 4.9e5 rad/s, found by tests/test_sim_fuzz.py) is
+    # refused too: it drove the lag state past STATE_LIMIT, a state the simulator then refused
+    sim.load_state_dict(saved)
+    sim.loco_params[1, 0, 10] = 486491.0
+    with pytest.raises(ValueError, match=r"loco_params of environment\(s\) \[1\] is negative, "
+                       r"NaN, inf or beyond 1e3"):
+        sim.step(actions[0])
 
 
 def test_a_state_saved_before_the_model_loads_into_an_ideal_simulator():

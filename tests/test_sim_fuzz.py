@@ -32,7 +32,13 @@ from blct.envs.helpers import _RecordingSim  # noqa: E402
 from blct.model.geometry import box_box_distance  # noqa: E402
 from blct.model.kinematics import robot_frame_velocities  # noqa: E402
 from blct.model.locomotion import N_STEP_PARAMS, preset  # noqa: E402
-from blct.sim.base import _CHECKED, _FIELDS, LOCOMOTION_FIELDS, STATE_LIMIT  # noqa: E402
+from blct.sim.base import (  # noqa: E402
+    _CHECKED,
+    _FIELDS,
+    LOCOMOTION_FIELDS,
+    PARAM_LIMIT,
+    STATE_LIMIT,
+)
 from blct.sim.simulator import DQCTSim  # noqa: E402
 
 pytestmark = pytest.mark.skipif(not AVAILABLE, reason="numba not importable")
@@ -128,8 +134,8 @@ def states(draw, n: int, dtype: torch.dtype, valid: bool = True):
         "loco_phase": t(draw(_rows(n, 2, _angle(dtype)))),
         # time constants, limits, stds, frequencies: 0, tiny, typical or huge
         "loco_params": t(draw(_rows(n, 2 * N_STEP_PARAMS, st.one_of(
-            _floats(dtype, 0.0, 1.0), _floats(dtype, 0.0, STATE_LIMIT),
-            st.sampled_from([0.0, torch.finfo(dtype).tiny, 0.25, 2.0]))))).reshape(
+            _floats(dtype, 0.0, 1.0), _floats(dtype, 0.0, PARAM_LIMIT),
+            st.sampled_from([0.0, torch.finfo(dtype).tiny, 0.25, 2.0, PARAM_LIMIT]))))).reshape(
                 n, 2, N_STEP_PARAMS),
         "index": torch.tensor(draw(st.lists(st.integers(0, POOL_SIZE - 1), min_size=n,
                                             max_size=n))),
@@ -164,7 +170,8 @@ def states(draw, n: int, dtype: torch.dtype, valid: bool = True):
 def _first_bad(d: dict, action: torch.Tensor | None = None) -> str | None:
     """The field the simulator must name, by its documented rules (independently of it):
     index outside the pool; a step count negative or from 2^62; NaN, inf or beyond
-    ±STATE_LIMIT in the bounded fields (also negative in the locomotion parameters); not
+    ±STATE_LIMIT in the bounded fields (negative or beyond PARAM_LIMIT in the locomotion
+    parameters); not
     finite elsewhere — in the order of ``_CHECKED``."""
     for name in _CHECKED:
         if name == "action":
@@ -177,7 +184,7 @@ def _first_bad(d: dict, action: torch.Tensor | None = None) -> str | None:
         elif _FIELDS[name][2] == "bounded":
             bad = not bool((d[name].abs() <= STATE_LIMIT).all())
         elif _FIELDS[name][2] == "nonneg":
-            bad = not bool(((d[name] >= 0) & (d[name] <= STATE_LIMIT)).all())
+            bad = not bool(((d[name] >= 0) & (d[name] <= PARAM_LIMIT)).all())
         else:
             bad = not bool(torch.isfinite(d[name]).all())
         if bad:

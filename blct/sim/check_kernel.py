@@ -26,12 +26,12 @@ def _first_bad_row(a, lo, hi):
 @njit(cache=True)
 def first_invalid(index, n_instances, steps, max_steps, state, last_cmd, robot_vel,
                   loco_vel, loco_drift, loco_bias, loco_yaw_error, loco_phase, loco_params,
-                  prev_dist, ep_return, path_length, action, limit):
+                  prev_dist, ep_return, path_length, action, limit, param_limit):
     """``(field, environment)`` of the first invalid entry of a simulator state and action,
     or ``(-1, -1)``. Field codes in the order of ``blct.sim.base._CHECKED``: 0 ``index``
     outside
     ``0..n_instances−1``; 1 ``steps`` outside ``0..max_steps−1``; 2–10 ``state``,
-    ``last_cmd``, ``robot_vel``, the locomotion fields (``loco_params`` must also be ≥ 0)
+    ``last_cmd``, ``robot_vel``, the locomotion fields (``loco_params`` within ``[0, param_limit]``)
     and 11 ``prev_dist`` NaN or beyond ``±limit``; 12–14 ``ep_return``, ``path_length``,
     ``action`` (``(N, 5)`` or no rows) not finite. Every floating field comes as a 2-D
     array ``(N, k)``.
@@ -70,7 +70,7 @@ def first_invalid(index, n_instances, steps, max_steps, state, last_cmd, robot_v
     r = _first_bad_row(loco_phase, -limit, limit)
     if r >= 0:
         return 9, r
-    r = _first_bad_row(loco_params, 0.0, limit)
+    r = _first_bad_row(loco_params, 0.0, param_limit)
     if r >= 0:
         return 10, r
     r = _first_bad_row(prev_dist, -limit, limit)

@@ -8,7 +8,7 @@ from typing import Any
 import torch
 from torch import Tensor
 
-from blct.sim.base import _CHECKED, _FIELDS, STATE_LIMIT, STEPS_LIMIT, SimCore
+from blct.sim.base import _CHECKED, _FIELDS, PARAM_LIMIT, STATE_LIMIT, STEPS_LIMIT, SimCore
 
 
 class Validated(SimCore):
@@ -51,7 +51,8 @@ class Validated(SimCore):
             field, _ = check(
                 f["index"].numpy(), n_instances, f["steps"].numpy(), STEPS_LIMIT,
                 *(f[name].reshape(N, -1).numpy() for name in _CHECKED[2:-1]),
-                self._no_action if action is None else action.numpy(), STATE_LIMIT)
+                self._no_action if action is None else action.numpy(), STATE_LIMIT,
+                PARAM_LIMIT)
             if field < 0:
                 return
         bad = self._bad_envs(f, n_instances, action)
@@ -73,7 +74,8 @@ class Validated(SimCore):
         bound = f"{STATE_LIMIT:.0e}".replace("e+0", "e")
         limit = ("is negative or beyond 2^62" if name == "steps" else
                  f"is NaN, inf or beyond ±{bound}" if kind == "bounded" else
-                 f"is negative, NaN, inf or beyond {bound}" if kind == "nonneg" else
+                 f"is negative, NaN, inf or beyond {PARAM_LIMIT:.0e}".replace("e+0", "e")
+                 if kind == "nonneg" else
                  "is not finite")
         raise ValueError(f"{name} of {shown} {limit} (environment {envs[0]}: {value}); {hint}")
 
@@ -86,7 +88,7 @@ class Validated(SimCore):
         for name in _CHECKED[2:-1]:
             t = f[name].reshape(N, -1)
             kind = _FIELDS[name][2]
-            ok = ((t.abs() <= lim) if kind == "bounded" else ((t >= 0) & (t <= lim))
+            ok = ((t.abs() <= lim) if kind == "bounded" else ((t >= 0) & (t <= PARAM_LIMIT))
                   if kind == "nonneg" else torch.isfinite(t))
             rows.append(~ok.all(-1))
         rows.append(torch.zeros_like(rows[0]) if action is None
