@@ -164,6 +164,10 @@ def test_locomotion_group_composes_and_overrides():
     ({"randomize": 1.0}, r"randomize must be in \[0, 1\)"),
     ({"drift": (0.1, 0.0, 0.0)}, "drift_tau must be > 0"),
     ({"yaw_scale_error": 0.3, "randomize": 0.2}, "turn the wrong way"),
+    # beyond PARAM_LIMIT (1e3), nominal or randomised: the lag state would leave the
+    # simulator's state limit
+    ({"drift": (1e5, 0.0, 0.0), "drift_tau": 1.0}, r"drift_vx = 100000.0 .* beyond 1000 "),
+    ({"tau": (900.0, 0.1, 0.1), "randomize": 0.2}, r"tau_vx = 900.0 \(randomised by 0.2\)"),
 ])
 def test_bad_parameters_are_refused(kwargs, match):
     with pytest.raises(ValueError, match=match):

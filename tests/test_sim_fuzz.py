@@ -31,14 +31,12 @@ from blct.envs.bounds import observation_bounds  # noqa: E402
 from blct.envs.helpers import _RecordingSim  # noqa: E402
 from blct.model.geometry import box_box_distance  # noqa: E402
 from blct.model.kinematics import robot_frame_velocities  # noqa: E402
-from blct.model.locomotion import N_STEP_PARAMS, preset  # noqa: E402
-from blct.sim.base import (  # noqa: E402
-    _CHECKED,
-    _FIELDS,
-    LOCOMOTION_FIELDS,
-    PARAM_LIMIT,
-    STATE_LIMIT,
+from blct.model.locomotion import (  # noqa: E402
+    N_STEP_PARAMS,
+    PARAM_LIMIT,  # noqa: E402
+    preset,
 )
+from blct.sim.base import _CHECKED, _FIELDS, LOCOMOTION_FIELDS, STATE_LIMIT  # noqa: E402
 from blct.sim.simulator import DQCTSim  # noqa: E402
 
 pytestmark = pytest.mark.skipif(not AVAILABLE, reason="numba not importable")

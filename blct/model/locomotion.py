@@ -143,6 +143,12 @@ STEP_PARAMS = ("tau_vx", "tau_vy", "tau_wz", "accel_lin", "accel_yaw", "noise_vx
                "noise_vy", "noise_wz", "drift_vx", "drift_vy", "drift_wz", "drift_tau",
                "sway", "sway_freq")
 N_STEP_PARAMS = len(STEP_PARAMS)
+PARAM_LIMIT = 1e3
+"""Largest valid step parameter, nominal or randomised (time constants in s, accelerations,
+noise, drift and sway amplitudes, sway frequency, all SI; the presets' are below 10). A
+drift or noise amplitude of 1e5 m/s drove the lag state beyond the simulator's state
+limit within a few steps; :class:`LocomotionParams` and a simulator's ``loco_params``
+(``blct.sim.base``) are both held to it."""
 N_COEFFS = 7  # the per-step constants of coefficients()
 _TRUNCATE = 3.0  # per-episode normal draws are truncated at ±3 std
 
@@ -199,6 +205,10 @@ class LocomotionParams:
         if self.randomize >= 1:
             raise ValueError(f"LocomotionParams.randomize must be in [0, 1), got "
                              f"{self.randomize} (a factor 1 − r must stay positive)")
+        for name, x in zip(STEP_PARAMS, self.step_vector()):
+            if x * (1 + self.randomize) > PARAM_LIMIT:
+                raise ValueError(f"LocomotionParams: {name} = {x} (randomised by "
+                                 f"{self.randomize}) is beyond {PARAM_LIMIT:g} (SI units)")
         if max(self.drift) > 0 and self.drift_tau <= 0:
             raise ValueError("LocomotionParams.drift_tau must be > 0 where drift is on, got "
                              f"drift={self.drift}, drift_tau={self.drift_tau}")

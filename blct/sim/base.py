@@ -25,7 +25,7 @@ from blct.scenarios import LayoutBatch
 if TYPE_CHECKING:
     from blct.sim.compiled_world import CompiledWorld
 
-__all__ = ["CONTEXTS", "LOCOMOTION_FIELDS", "PARAM_LIMIT", "STATE_LIMIT", "STEPS_LIMIT", "SimCore"]
+__all__ = ["CONTEXTS", "LOCOMOTION_FIELDS", "STATE_LIMIT", "STEPS_LIMIT", "SimCore"]
 
 CONTEXTS = ("qp", "nls")
 
@@ -35,14 +35,8 @@ tracked velocities, the geodesic distance. The simulator's own states stay far i
 (maps span metres, angles are wrapped to (−π, π]); beyond it float32 geometry is
 meaningless and, further out, squared distances and angle differences overflow."""
 
-PARAM_LIMIT = 1e3
-"""Largest valid locomotion parameter (``loco_params``: time constants in s, accelerations,
-noise, drift and sway amplitudes, sway frequency, all SI). The presets' are below 10; a
-drift or noise amplitude of 1e5 m/s, accepted before, drove the lag state beyond
-``STATE_LIMIT`` within a few steps, so the simulator wrote a state it then refused."""
-
 # The per-environment fields of a state: trailing shape, floating (else int64), and what
-# their values must be: "bounded" within ±STATE_LIMIT, "nonneg" in [0, PARAM_LIMIT],
+# their values must be: "bounded" within ±STATE_LIMIT, "nonneg" in [0, locomotion.PARAM_LIMIT],
 # "finite" only finite (None: integers, checked on their own).
 _FIELDS: dict[str, tuple[tuple[int, ...], bool, str | None]] = {
     "state": ((5,), True, "bounded"),

@@ -8,7 +8,8 @@ from typing import Any
 import torch
 from torch import Tensor
 
-from blct.sim.base import _CHECKED, _FIELDS, PARAM_LIMIT, STATE_LIMIT, STEPS_LIMIT, SimCore
+from blct.model.locomotion import PARAM_LIMIT
+from blct.sim.base import _CHECKED, _FIELDS, STATE_LIMIT, STEPS_LIMIT, SimCore
 
 
 class Validated(SimCore):
