@@ -53,7 +53,7 @@ everything that is not the decision itself already lives in the modules above.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -213,19 +213,15 @@ class Controller:
         (:func:`blct.config.world_params`); the policy is unchanged."""
         stored, actor, obs_rms = read_checkpoint(run_or_checkpoint)
         stored_lower = stored.get("lower")
-        # named before the schema check: no NLS configuration is usable here
-        if isinstance(stored_lower, dict) and stored_lower.get("name") == "nls":
-            raise ControllerError(f"{run_or_checkpoint}: lower=nls (the NLS lower level) has "
-                                  "no compiled controller; use blct.experiments.evaluate "
-                                  "with the PPO policy")
+        # asked before the schema check: an NLS run's config is not one this controller reads
+        if isinstance(stored_lower, Mapping) and lower_context(stored_lower) != "qp":
+            raise ControllerError(f"{run_or_checkpoint}: lower={stored_lower.get('name')} (the "
+                                  "NLS lower level) has no compiled controller; use "
+                                  "blct.experiments.evaluate with the PPO policy")
         try:  # the controller runs on this machine's CPU whatever device trained the run
             cfg = RunConfig.from_dict({**stored, "device": "cpu"})
         except ConfigError as exc:
             raise ControllerError(f"{run_or_checkpoint}: its stored config: {exc}") from exc
-        if lower_context(cfg.lower) != "qp":
-            raise ControllerError(f"{run_or_checkpoint}: lower={cfg.lower.name} (the "
-                                  "NLS lower level) has no compiled controller; use "
-                                  "blct.experiments.evaluate with the PPO policy")
         ppo = cfg.train.ppo
         if not ppo.norm_obs:
             obs_rms = None
