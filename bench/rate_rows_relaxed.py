@@ -10,9 +10,11 @@ by success, the smallest clearance, and how far a robot's own-frame command (v_x
 jumps between decisions (99th percentile and maximum; the walker fell where it reversed).
 Configurations: today's lower level (``walls_per_body`` 2), the same with 6 walls' worth
 of witness rows (what the rate rows need, ``blct.config.RATE_ROWS_WALLS``) and the rate
-rows; all from the same seeds.
+rows with either braking-aware barrier (``lower.rate_barrier``: proportional, stopping);
+all from the same seeds.
 
     .venv/bin/python bench/rate_rows_relaxed.py                       # 3 scenarios, 32 × 150
+    .venv/bin/python bench/rate_rows_relaxed.py --steps 300 --configs proportional stopping
     .venv/bin/python bench/rate_rows_relaxed.py --instances 16 --steps 100 --scenarios left
 """
 
@@ -27,7 +29,7 @@ import torch
 
 from bilevel import QPLayer
 from blct import scenarios
-from blct.config import SimParams
+from blct.config import LowerParams, SimParams
 from blct.lower.qp import DQCTLowerLevel
 from blct.lower.robust import barrier_rate
 from blct.model.kinematics import robot_frame_velocities
@@ -89,14 +91,23 @@ def main() -> None:
     ap.add_argument("--steps", type=int, default=150)
     ap.add_argument("--noise", type=float, default=0.3)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--configs", nargs="+", default=["plain-K2", "plain-K6", "proportional",
+                                                     "stopping"],
+                    choices=["plain-K2", "plain-K6", "proportional", "stopping"],
+                    help="lower levels: today's without rate rows (2 or 6 walls per body), "
+                         "rate rows with the proportional or the stopping barrier")
+    ap.add_argument("--stop-share", type=float, default=LowerParams().stop_share,
+                    help="lower.stop_share of the stopping barrier")
     args = ap.parse_args()
     base = SimParams(locomotion=preset("go1_walking"))
     rows = {}
-    configs = (("rate_rows=false K=2", False, 2), ("rate_rows=false K=6", False, 6),
-               ("rate_rows=true K=6", True, 6))
-    for name, on, walls in configs:
+    configs = {"plain-K2": (False, 2, "stopping"), "plain-K6": (False, 6, "stopping"),
+               "proportional": (True, 6, "proportional"), "stopping": (True, 6, "stopping")}
+    for name in args.configs:
+        on, walls, barrier = configs[name]
         p = dataclasses.replace(base, lower=dataclasses.replace(
-            base.lower, rate_rows=on, walls_per_body=walls))
+            base.lower, rate_rows=on, walls_per_body=walls, rate_barrier=barrier,
+            stop_share=args.stop_share))
         for s in args.scenarios:
             r = run(p, s, args.instances, args.steps, args.noise, args.seed)
             rows[f"{name} {s}"] = r

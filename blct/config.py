@@ -96,6 +96,9 @@ class TeamParams:
 #: scripted driver: relaxed QPs 3.6 % with 2, 0.6 % with 4, 0 with 6)
 RATE_ROWS_WALLS = 6
 
+#: how the barrier rows respect the command-rate rows' limit (LowerParams.rate_barrier)
+RATE_BARRIERS = ("stopping", "proportional")
+
 
 @dataclass(frozen=True)
 class LowerParams:
@@ -128,9 +131,17 @@ class LowerParams:
     # command-rate rows: each robot's own-frame command stays within a·Δt/g of the team
     # command its lag state amounts to, per axis (a the rate limit, g the lag's per-step
     # response), so its executed velocity changes by at most a·Δt a step; and the barrier
-    # rate α is capped at the share a braking team sheds per step, Δt/N_max (the
-    # backup-brake argument: blct.lower.robust.rate_steps, barrier_rate)
+    # rows are made braking-aware (rate_barrier; blct.lower.robust.rate_steps, barrier_rate)
     rate_rows: bool = False
+    # how the barrier rows respect the rate limit with rate_rows: "stopping" caps each
+    # row's approach speed at the speed from which a rate-limited brake stops before the
+    # margin (a per-row stopping distance); "proportional" caps α at the share a braking
+    # team sheds per step, Δt/N_max (provably feasible for a translating team, and slow)
+    rate_barrier: str = "stopping"
+    # the share of the rate rows' linear limit the stopping barrier plans to brake with;
+    # the rest of each step's a·Δt is left for what the rows do not predict (noise, a
+    # turn, several rows binding at once)
+    stop_share: float = 0.5
     # the rate rows' limits: linear (m/s², per own-frame axis) and yaw (rad/s²); 0 = the
     # world preset's locomotion.accel_max at its gentlest randomised draw
     rate_linear: float = 0.0
@@ -147,6 +158,11 @@ class LowerParams:
                 f"LowerParams.lag_rate must be true or false, got {self.lag_rate!r}")
         if not isinstance(self.brake, bool):
             raise ValueError(f"LowerParams.brake must be true or false, got {self.brake!r}")
+        if not _is_real(self.stop_share) or not 0 < self.stop_share <= 1:
+            raise ValueError(f"LowerParams.stop_share must be in (0, 1], got {self.stop_share!r}")
+        if self.rate_barrier not in RATE_BARRIERS:
+            raise ValueError(f"LowerParams.rate_barrier must be one of {RATE_BARRIERS}, got "
+                             f"{self.rate_barrier!r}")
         if not isinstance(self.predict_lag, bool):
             raise ValueError(
                 f"LowerParams.predict_lag must be true or false, got {self.predict_lag!r}")

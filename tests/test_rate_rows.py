@@ -25,6 +25,7 @@ from blct.lower.robust import (
     rate_reference,
     rate_rows_on,
     rate_steps,
+    stopping_deceleration,
 )
 from blct.lower.robust_kernels import rate_rows_batch
 from blct.lower.rows import N_VELOCITY_ROWS as V
@@ -115,11 +116,12 @@ def test_rate_rows_bound_each_robots_command_around_the_lag_command():
     assert bool((new["h"][:, :12] < plain["h"][:, :12] - 1e-3).any())
 
 
-def test_off_changes_nothing_and_on_caps_the_barrier_rate():
-    """Off (the default), the context is the plain adjusted one, bit for bit; on, the
-    barrier rows are today's written with α = min(α, g_min, Δt/N_max)."""
+def test_off_changes_nothing_and_proportional_caps_the_barrier_rate():
+    """Off (the default), the context is the plain adjusted one, bit for bit; on with
+    ``rate_barrier="proportional"``, the barrier rows are today's written with
+    α = min(α, g_min, Δt/N_max)."""
     st, walls, mask, u, _ = _poses()
-    off, on = _params(rate_rows=False), _params()
+    off, on = _params(rate_rows=False), _params(rate_barrier="proportional")
     assert LowerParams().rate_rows is False
     a_lin, a_yaw = WALKING.accel_max
     team = on.team
@@ -128,6 +130,7 @@ def test_off_changes_nothing_and_on_caps_the_barrier_rate():
     assert barrier_rate(on) == pytest.approx(min(on.lower.alpha, *nominal_gains(on),
                                                  on.dt / n_max))
     assert barrier_rate(off) == min(off.lower.alpha, *nominal_gains(off))
+    assert stopping_deceleration(on) == 0.0
     # the barrier rows of "on" are those of "off" with the brake's α
     same_alpha = dataclasses.replace(off, lower=dataclasses.replace(off.lower,
                                                                     alpha=brake_rate(on)))
@@ -135,6 +138,74 @@ def test_off_changes_nothing_and_on_caps_the_barrier_rate():
     want = adjust_context(constraint_rows(st, walls, mask, same_alpha), st, u, same_alpha)
     torch.testing.assert_close(got["G"], want["G"], rtol=0, atol=0)
     torch.testing.assert_close(got["h"][:, V:], want["h"][:, V:], rtol=0, atol=0)
+
+
+def test_the_stopping_barrier_caps_each_row_at_its_stopping_speed():
+    """With ``rate_barrier="stopping"`` (the default) α stays min(α, g_min) and each
+    binding row's approach speed is capped at f(x) = √((aΔt/2)² + 2a·x) − aΔt/2, x its
+    gap beyond d_safe + tube: rebuilt here from the plain rows, independently of the code's
+    order of operations (float64). f is the discrete stopping speed: f(x − f(x)·Δt) =
+    f(x) − a·Δt, so shedding a·Δt a step keeps a row that held."""
+    st, walls, mask, u, _ = _poses()
+    on = _params()
+    assert on.lower.rate_barrier == "stopping"
+    alpha = min(on.lower.alpha, *nominal_gains(on))
+    assert barrier_rate(on) == alpha
+    assert rate_limits(on)[0] == WALKING.accel_max[0]
+    a = stopping_deceleration(on)
+    assert a == 0.5 * WALKING.accel_max[0]  # stop_share ½ ≤ 1/(2 − α)
+    # no lag prediction, no tube: h of a binding row is the approach speed it allows
+    bare = dataclasses.replace(on, lower=dataclasses.replace(on.lower, predict_lag=False,
+                                                             tube=0.0))
+    plain = constraint_rows(st.double(), walls.double(), mask, bare)
+    got = adjust_context(plain, st.double(), u.double(), bare)
+    hb = plain["h"][:, V:]
+    binding = (plain["G"][:, V:] != 0).any(-1)
+    x = hb * on.dt / alpha
+    half = 0.5 * a * on.dt  # a: the cap's deceleration
+    f = torch.sqrt(half ** 2 + 2 * a * x.clamp_min(0)) - half
+    want = torch.where(binding & (x > 0), torch.minimum(hb, f), hb)
+    torch.testing.assert_close(got["h"][:, V:], want, rtol=1e-12, atol=1e-12)
+    assert bool((want < hb - 0.05).any())  # the cap binds on some rows far from walls
+    assert bool((want == hb)[binding & (x > 0) & (x < 0.07)].all())  # near walls: the rate α
+    xs = torch.linspace(0.01, 3.0, 200, dtype=torch.float64)
+    fx = torch.sqrt(half ** 2 + 2 * a * xs) - half
+    fnext = torch.sqrt(half ** 2 + 2 * a * (xs - fx * on.dt)) - half
+    torch.testing.assert_close(fnext, fx - a * on.dt, rtol=0, atol=1e-12)
+    with pytest.raises(ValueError, match="rate_barrier"):
+        LowerParams(rate_barrier="linear")
+    for bad in (0.0, 1.5, True, float("nan")):
+        with pytest.raises(ValueError, match="stop_share"):
+            LowerParams(stop_share=bad)
+
+
+def _row_cap(x, alpha, b, dt):
+    """A barrier row's allowed approach speed with the stopping cap: min(α·x/Δt, f_b(x))."""
+    half = 0.5 * b * dt
+    return np.minimum(alpha * x / dt, np.sqrt(half ** 2 + 2 * b * np.maximum(x, 0)) - half)
+
+
+@pytest.mark.parametrize("alpha", [0.1, 0.283, 0.5, 1.0])
+def test_a_row_that_holds_holds_a_step_later_for_a_rate_limited_brake(alpha):
+    """Per row: for every gap x and approach speed s ≤ h(x), shedding a·Δt (the rate
+    limit) keeps s − a·Δt ≤ h(x − s·Δt), h the capped row, when the cap plans with
+    κ = min(½, 1/(2 − α)) of a (stopping_deceleration); planning with all of a (κ = 1)
+    fails near the wall, where the linear part asks for more than a·Δt."""
+    dt, a = 0.1, 0.75
+    x = np.linspace(1e-4, 2.0, 4001)[:, None]
+    share = np.linspace(0.0, 1.0, 101)[None, :]
+
+    def worst(kappa: float) -> float:
+        h = _row_cap(x, alpha, kappa * a, dt)
+        s = share * h
+        nxt = _row_cap(x - s * dt, alpha, kappa * a, dt)
+        return float(((s - a * dt) - nxt).max())
+
+    p = _params(alpha=alpha, lag_rate=False)
+    assert barrier_rate(p) == alpha
+    assert worst(stopping_deceleration(p) / a) <= 1e-12
+    if alpha < 0.9:
+        assert worst(1.0) > 1e-3
 
 
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])

@@ -1,15 +1,18 @@
 """Recursive feasibility with the command-rate rows (docs/design.md §7, "Command-rate rows
 and the braking barrier"): from random poses and lag states where the QP was feasible at
-t, a step of the nominal (noise-free) walking world later the brake — the executed team
-command scaled by ``1 − α``, α the rows' rate — satisfies the rows, and the QP is
-feasible. Exact per row for a translating team (up to witnesses the step brings in);
-turning (a robot carries its lag state around with it) is the argument's error term,
-measured here."""
+t, a step of the nominal (noise-free) walking world later the QP is feasible again.
+Proportional barrier: the brake — the executed team command scaled by ``1 − α``, α the
+rows' rate — satisfies the rows, exactly per row for a translating team (up to
+witnesses the step brings in); turning (a robot carries its lag state around with it) is
+the argument's error term, measured here. Stopping barrier (the default): each row is
+feasible a step later for a brake along its own normal; with several rows binding there
+is no one brake for all of them, so the QP's feasibility at t + 1 is what is measured."""
 
 from __future__ import annotations
 
 import dataclasses
 
+import pytest
 import torch
 
 from bilevel import QPLayer
@@ -33,14 +36,14 @@ NOMINAL = dataclasses.replace(preset("go1_walking"), noise=(0.0, 0.0, 0.0),
                               yaw_scale_error=0.0)
 
 
-def _world(translating: bool) -> SimParams:
+def _world(translating: bool, barrier: str = "proportional") -> SimParams:
     """go1_walking, noise free, rate rows on; ``translating``: the argument's own setting —
     yaw-rate limits ~0 and one lag on both linear axes (frames do not turn, lag states
     stay one rigid team command), and the locomotion model without its norm limit on the
     linear change (the rate rows bound each axis by a·Δt, a diagonal change up to √2·a·Δt
     in norm, which that limit would shorten: the step then differs from the predicted),
-    the rows' limits given as go1_walking's."""
-    lower = {"rate_rows": True, "walls_per_body": RATE_ROWS_WALLS}
+    the rows' limits given as go1_walking's. ``barrier``: ``lower.rate_barrier``."""
+    lower = {"rate_rows": True, "walls_per_body": RATE_ROWS_WALLS, "rate_barrier": barrier}
     if not translating:
         return SimParams(locomotion=NOMINAL, lower=LowerParams(**lower))
     a_lin, a_yaw = NOMINAL.accel_max
@@ -141,3 +144,19 @@ def test_turning_is_the_error_term_and_relaxed_solves_stay_rare():
     assert out["next_relaxed"] <= 0.005 * out["feasible"], out
     assert out["brake_ok"] >= 0.6 * out["feasible"], out
     assert out["brake_worst"] < 0.1, out
+
+
+@pytest.mark.parametrize("translating", [True, False])
+def test_the_stopping_barrier_stays_feasible(translating):
+    """The default barrier (per-row stopping cap at half the rate limit, α = min(α, g_min)):
+    a QP feasible at t is feasible at t + 1 (measured: 0 of 1022 translating; turning, where
+    no per-row argument covers the turn, 1 of 914 relaxed); it admits more of the random
+    starts than the proportional barrier (1022 / 914 against 1024 / 698 feasible at t)."""
+    p = _world(translating, "stopping")
+    assert barrier_rate(p) == min(p.lower.alpha, *nominal_gains(p))
+    out = _run(p)
+    assert out["feasible"] > 850, out
+    if translating:
+        assert out["next_relaxed"] == 0, out
+    else:
+        assert out["next_relaxed"] <= 0.005 * out["feasible"], out

@@ -85,6 +85,7 @@ from blct.controller.kernels import (
     _F_RATE,
     _F_RAY_RANGE,
     _F_SIZE,
+    _F_STOP,
     _F_W,
     _I_K,
     _I_LAYERS,
@@ -160,6 +161,7 @@ class Controller:
         rate = robust_lower.rate_rows_on(params)
         if rate:
             fp[_F_RATE:_F_RATE + 3] = robust_lower.rate_steps(params)
+            fp[_F_STOP] = robust_lower.stopping_deceleration(params)
         fp[_F_CLIP] = clip_obs
         # The objective as the training-time builder forms it (float32 W, Q = WᵀW)
         W = objective_matrix(params, torch.float32)
@@ -380,7 +382,8 @@ class Controller:
 
 #: The lower level's options this controller implements (blct.lower.qp, robust_lower).
 SUPPORTED_LOWER = ("alpha", "d_safe", "yaw_weight", "walls_per_body", "omega_payload_max",
-                   "predict_lag", "tube", "lag_rate", "rate_rows", "rate_linear", "rate_yaw")
+                   "predict_lag", "tube", "lag_rate", "rate_rows", "rate_barrier", "stop_share",
+                   "rate_linear", "rate_yaw")
 
 
 def _check_lower_supported(params: SimParams) -> None:

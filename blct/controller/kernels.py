@@ -34,7 +34,8 @@ _F_GAINS, _F_MARGIN_RHS, _F_LINK, _F_CLIP, _F_Q = 18, 21, 22, 23, 24  # Q: 25 en
 _F_FEAS_TOL, _F_CERT_TOL, _F_W = 49, 50, 51  # W: 30 entries (6 × 5)
 _F_POLICY_SCALE = 81  # the policy's action_scale buffer (float32 values): 5 entries
 _F_RATE = 86  # the command-rate rows' steps δ (v_x, v_y, ω): 3 entries
-_F_SIZE = 89
+_F_STOP = 89  # the stopping cap's deceleration (blct.lower.robust.stopping_deceleration)
+_F_SIZE = 90
 # ... and of the integer vector ``ip``.
 _I_K, _I_PREDICT, _I_NORM, _I_QP, _I_LAYERS, _I_MAX_STEPS, _I_RATE = 0, 1, 2, 3, 4, 5, 6
 _I_SIZES = 7
@@ -84,10 +85,12 @@ def _prepare(state, last_cmd, velocity, index, frames, corners, wall_mask, goal,
         fp[_F_ALPHA], fp[_F_D_SAFE], fp[_F_DT], H_CAP, FAR, obs, Gk, hk)
     predict = ip[_I_PREDICT] != 0
     margin_rhs = fp[_F_MARGIN_RHS]
-    if want_ctx and (predict or margin_rhs > 0.0):
+    stop_a = fp[_F_STOP]
+    if want_ctx and (predict or margin_rhs > 0.0 or stop_a > 0.0):
         for b in range(B):
             robust_rows_env(state[b], velocity[b], G[b], h[b], fp[_F_LINK], fp[_F_GAINS],
-                            fp[_F_GAINS + 1], fp[_F_GAINS + 2], predict, margin_rhs)
+                            fp[_F_GAINS + 1], fp[_F_GAINS + 2], predict, margin_rhs,
+                            stop_a, fp[_F_DT] / fp[_F_ALPHA], 0.5 * stop_a * fp[_F_DT])
     if want_ctx and ip[_I_RATE] != 0:  # command-rate rows (blct.lower.robust_kernels)
         for b in range(B):
             rate_rows_env(G[b], h[b], velocity[b], fp[_F_LINK], fp[_F_RATE],

@@ -123,13 +123,15 @@ def barrier_rate(params: SimParams) -> float:
     standard 84.3 → 96.3 %, hard 17.0 → 46.7 % success; go1 (g_min = 0.28) hard 96.7 →
     98.0 %. In the ideal world (g = 1) α is unchanged.
 
-    With ``lower.rate_rows`` α is also capped at :func:`brake_rate`, the share of its
-    approach speed a braking team sheds per step under the rate limits.
+    With ``lower.rate_rows`` and ``lower.rate_barrier="proportional"`` α is also capped at
+    :func:`brake_rate`, the share of its approach speed a braking team sheds per step under
+    the rate limits (with ``"stopping"``, the default, the rows get the stopping cap of
+    :func:`stopping_deceleration` instead and α stays).
     """
     alpha = params.lower.alpha
     if params.lower.lag_rate and _has_lag(params):
         alpha = min(alpha, *nominal_gains(params))
-    if rate_rows_on(params):
+    if rate_rows_on(params) and params.lower.rate_barrier == "proportional":
         alpha = min(alpha, brake_rate(params))
     return alpha
 
@@ -208,6 +210,32 @@ def braking_deceleration(params: SimParams) -> float:
     if not params.lower.brake or loco.accel_max[0] <= 0:
         return 0.0
     return loco.accel_max[0] * (1.0 - loco.randomize)
+
+
+def stopping_deceleration(params: SimParams) -> float:
+    """The deceleration ``b`` (m/s²) of the stopping cap the command-rate rows put on every
+    barrier row (``lower.rate_rows`` with ``lower.rate_barrier="stopping"``): the share
+    ``κ = min(lower.stop_share, 1/(2 − α))`` of the rate rows' linear limit ``a``
+    (:func:`rate_limits`), α the rows' rate (:func:`barrier_rate`); 0 (no cap) otherwise.
+
+    The cap: a row that lets its witness approach at speed ``s`` with ``x = d − d*`` left
+    (``d*`` = d_safe + tube) asks ``s ≤ f(x) = √((bΔt/2)² + 2b·x) − bΔt/2``, i.e.
+    ``x ≥ s²/(2b) + s·Δt/2``: the distance that speed covers this step and then while the
+    robot sheds ``b·Δt`` of it per step. Why this ``f``: it is the exact discrete stopping
+    speed, ``f(x − f(x)·Δt) = f(x) − b·Δt``. Why ``κ ≤ 1/(2 − α)``: near the wall the
+    row's linear part ``α·x/Δt`` is the smaller, and asks the approach speed to fall by the
+    share α a step; up to the speed where the two meet that is at most ``a·Δt`` exactly
+    when ``κ ≤ 1/(2 − α)`` (κ = ½ satisfies it for every α). Then a row that holds now
+    holds a step later for a brake that sheds ``a·Δt`` of that witness's approach speed
+    (recursive feasibility per row, docs/design.md §7), while the team may approach a wall
+    at a speed it can still stop from — where the proportional barrier rate ``Δt/N_max``
+    (0.084 in go1_walking) lets the gap shrink by only 8 % a step. The share left over,
+    ``(1 − κ)·a·Δt`` a step, absorbs what the rows do not predict (noise, turning, several
+    rows binding at once)."""
+    if not rate_rows_on(params) or params.lower.rate_barrier != "stopping":
+        return 0.0
+    share = min(params.lower.stop_share, 1.0 / (2.0 - barrier_rate(params)))
+    return share * rate_limits(params)[0]
 
 
 def lag_map(state: Tensor, u: Tensor, params: SimParams) -> tuple[Tensor, Tensor]:
@@ -312,15 +340,22 @@ def adjust_context(context: Mapping[str, Tensor], state: Tensor, u: Tensor,
     margin = tube_margin(params)
     alpha = barrier_rate(params)
     tube_rhs = alpha * margin / params.dt
-    a_brake = braking_deceleration(params)
-    if a_brake > 0:
+    a_brake, a_stop = braking_deceleration(params), stopping_deceleration(params)
+    if a_brake > 0 or a_stop > 0:
         # a row's h is the approach speed it allows, α·(d − d_safe − margin)/Δt after the
         # tube; past the distance a robot needs to stop from that speed, cap it at
-        # √(2·a·(d − d_safe − margin)) (the tube is subtracted again below)
+        # √(2·a·(d − d_safe − margin)) (brake) or at the discrete stopping speed of
+        # stopping_deceleration (rate rows); the tube is subtracted again below
         speed = hb - tube_rhs
         gap = speed * (params.dt / alpha)
-        cap = torch.sqrt(2.0 * a_brake * gap.clamp_min(0))
-        hb = torch.where(gap > 0, torch.minimum(speed, cap), speed) + tube_rhs
+        capped = speed
+        if a_brake > 0:
+            capped = torch.minimum(capped, torch.sqrt(2.0 * a_brake * gap.clamp_min(0)))
+        if a_stop > 0:
+            half = 0.5 * a_stop * params.dt
+            cap = torch.sqrt(half * half + 2.0 * a_stop * gap.clamp_min(0)) - half
+            capped = torch.minimum(capped, cap)
+        hb = torch.where(gap > 0, capped, speed) + tube_rhs
     if params.lower.predict_lag and _has_lag(params):
         M, m = lag_map(state.to(G.dtype), u, params)
         hb = hb - torch.einsum("nrc,nc->nr", Gb, m)

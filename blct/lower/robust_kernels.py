@@ -31,9 +31,12 @@ def _f32(x):
 
 
 @njit(cache=True)
-def robust_rows_env(st, u, G, h, link_length, gain_x, gain_y, gain_w, predict, margin_rhs):
+def robust_rows_env(st, u, G, h, link_length, gain_x, gain_y, gain_w, predict, margin_rhs,
+                    stop_a, gap_scale, stop_half):
     """:func:`blct.lower.robust.adjust_context` of one team's rows (float32 arrays, in
-    place): barrier rows written for the executed command ``M z + m(u)`` (``predict``) and
+    place): barrier rows capped at the stopping speed (``stop_a`` > 0, the deceleration of
+    :func:`blct.lower.robust.stopping_deceleration`; ``gap_scale`` = Δt/α, ``stop_half`` =
+    a·Δt/2), written for the executed command ``M z + m(u)`` (``predict``) and
     tightened by the tube (``margin_rhs`` = α·margin/Δt); rows that do not bind stay.
     ``link_length`` and the nominal gains ``g`` (:func:`blct.lower.robust.nominal_gains`)
     as float64 numbers; ``st (5,)``, ``u (2, 3)`` float32-rounded values.
@@ -98,6 +101,13 @@ def robust_rows_env(st, u, G, h, link_length, gain_x, gain_y, gain_w, predict, m
         if not binding:
             continue
         hr = np.float64(h[r])
+        if stop_a > 0.0:  # the stopping cap, in the torch path's order of float32 steps
+            speed = f(hr - margin)
+            gap = f(speed * f(gap_scale))
+            if gap > 0.0:
+                root = f(math.sqrt(f(f(stop_half * stop_half) + f(f(2.0 * stop_a) * gap))))
+                speed = min(speed, f(root - f(stop_half)))
+            hr = f(speed + margin)
         if predict:
             acc = 0.0
             for c in range(5):
