@@ -31,7 +31,9 @@ lower:
   tube: 1.0           # noise tube k: keep d_safe + k·Δt·σ_v from walls (blct.lower.robust)
   brake: false        # cap approach speeds at the braking distance of the preset's accel. limit
   lag_rate: true      # cap alpha at the preset's per-step lag response 1 - exp(-dt/tau) (blct.lower.robust)
-  rate_rows: false    # command-rate rows + alpha capped at a braking team's per-step share; needs walls_per_body >= 6 (blct.lower.robust)
+  rate_rows: false    # command-rate rows + braking-aware barrier rows; needs walls_per_body >= 6 (blct.lower.robust)
+  rate_barrier: stopping  # with rate_rows: stopping (per-row stopping-distance cap) | proportional (alpha <= dt/N_max)
+  stop_share: 0.5     # stopping barrier: the share of the rate limit it plans to brake with (the rest absorbs noise)
   rate_linear: 0.0    # rate rows' linear limit (m/s^2); 0: the preset's locomotion.accel_max
   rate_yaw: 0.0       # rate rows' yaw limit (rad/s^2); 0: the preset's locomotion.accel_max
 reward:
