@@ -10,9 +10,12 @@ A :class:`BatchedEnv` steps ``num_envs`` environments at once, all as torch tens
 environment, and the returned ``obs`` / ``context`` are the first ones of the *new*
 episode. The true last observation is in ``info["final_obs"]`` (``(N, obs_dim)``; equal to
 ``obs`` where the episode goes on), so a *truncated* episode can be bootstrapped with
-V(final_obs). ``info.get("episode_metrics")`` is an optional ``dict[str, Tensor (N,)]``
-whose entries are meaningful where ``terminated | truncated`` (e.g. ``"return"``,
-``"length"``, ``"success"``); PPO averages them over the episodes that finished.
+V(final_obs); an environment with a context may also give the context at the true last
+observation in ``info["final_context"]`` (off-policy learners project their bootstrap
+action with it; :class:`GymVectorAdapter` does). ``info.get("episode_metrics")`` is an
+optional ``dict[str, Tensor (N,)]`` whose entries are meaningful where
+``terminated | truncated`` (e.g. ``"return"``, ``"length"``, ``"success"``); PPO averages
+them over the episodes that finished.
 
 ``context`` is whatever the policy's lower level needs to build its QP from (obstacles,
 limits, ...): ``None``, a tensor, or a ``dict[str, Tensor]``, always batched along dim 0.
@@ -256,8 +259,12 @@ class GymVectorAdapter:
         }
         self._ep_return[done] = 0.0
         self._ep_length[done] = 0
+        context = self._context(obs, gym_info)
+        # The context at the true last observation (the new episode's where one ended).
+        final_context = self._context(final_obs, gym_info) if done.any() else context
         info = {
             "final_obs": self._obs(final_obs),
+            "final_context": final_context,
             "episode_metrics": metrics,
             "gym_info": gym_info,
             "action_clipped": torch.as_tensor(changed, device=self.device),
@@ -267,7 +274,7 @@ class GymVectorAdapter:
             torch.as_tensor(reward, device=self.device).to(self.dtype),
             torch.as_tensor(terminated, device=self.device),
             torch.as_tensor(truncated, device=self.device),
-            self._context(obs, gym_info),
+            context,
             info,
         )
 

@@ -61,6 +61,39 @@ def mlp(sizes: Sequence[int], activation: type[nn.Module] = nn.Tanh, out_gain: f
     return nn.Sequential(*layers)
 
 
+def check_lower(gradient: str, lower: Builder | None, layer: LowerLevel | None) -> LowerLevel:
+    """Validate a gradient mode against its lower level; returns the layer to use (default
+    ``QPLayer("native", "implicit")``). Shared by every upper level (PPO's policy, SAC's
+    actor), so a mode means the same and is refused for the same reasons everywhere."""
+    if gradient not in GRADIENTS:
+        raise ValueError(f"unknown gradient mode {gradient!r}; choose one of {GRADIENTS}")
+    if gradient != "none" and lower is None:
+        raise ValueError(f"gradient {gradient!r} needs a lower level (lower=...)")
+    layer = layer if layer is not None else QPLayer("native", "implicit")
+    if gradient == "implicit" and getattr(layer, "gradient", "detached") == "detached":
+        raise ValueError(
+            "gradient 'implicit' needs a layer that differentiates: QPLayer with "
+            "gradient='implicit' (or NLSLayer with 'implicit' / 'unrolled' / 'truncated')"
+        )
+    return layer
+
+
+def project_action(layer: LowerLevel, lower: Builder, y: Tensor, context: Context,
+                   act_dim: int, aux_dim: int) -> tuple[Tensor, QPInfo]:
+    """z*(y) through ``layer`` (with its gradient); the action part of z when the lower
+    level has auxiliary variables (``aux_dim``, see the module docstring)."""
+    z, info = layer(lower(y, context))
+    size = act_dim + aux_dim
+    if z.shape[-1] != size:
+        raise ValueError(
+            f"the lower level returned {z.shape[-1]} variables, expected act_dim + "
+            f"aux_dim = {act_dim} + {aux_dim} (set aux_dim for auxiliaries)"
+        )
+    if aux_dim:
+        z = z[..., :act_dim]
+    return z, info
+
+
 @dataclass
 class PolicyStep:
     """One decision of the policy for a batch (all detached)."""
@@ -121,16 +154,7 @@ class BilevelPolicy(nn.Module):
         super().__init__()
         if isinstance(aux_dim, bool) or not isinstance(aux_dim, int) or aux_dim < 0:
             raise ValueError(f"aux_dim must be a non-negative integer, got {aux_dim!r}")
-        if gradient not in GRADIENTS:
-            raise ValueError(f"unknown gradient mode {gradient!r}; choose one of {GRADIENTS}")
-        if gradient != "none" and lower is None:
-            raise ValueError(f"gradient {gradient!r} needs a lower level (lower=...)")
-        layer = layer if layer is not None else QPLayer("native", "implicit")
-        if gradient == "implicit" and getattr(layer, "gradient", "detached") == "detached":
-            raise ValueError(
-                "gradient 'implicit' needs a layer that differentiates: QPLayer with "
-                "gradient='implicit' (or NLSLayer with 'implicit' / 'unrolled' / 'truncated')"
-            )
+        layer = check_lower(gradient, lower, layer)
         self.gradient = gradient
         self.lower = lower
         self.layer = layer
@@ -153,16 +177,7 @@ class BilevelPolicy(nn.Module):
         """z*(y) through the lower level (with the layer's gradient); the action part of z
         when the lower level has auxiliary variables."""
         assert self.lower is not None  # required unless gradient == "none" (never projects)
-        z, info = self.layer(self.lower(y, context))
-        size = self.act_dim + self.aux_dim
-        if z.shape[-1] != size:
-            raise ValueError(
-                f"the lower level returned {z.shape[-1]} variables, expected act_dim + "
-                f"aux_dim = {self.act_dim} + {self.aux_dim} (set aux_dim for auxiliaries)"
-            )
-        if self.aux_dim:
-            z = z[..., : self.act_dim]
-        return z, info
+        return project_action(self.layer, self.lower, y, context, self.act_dim, self.aux_dim)
 
     def mean(self, obs: Tensor, context: Context) -> tuple[Tensor, Tensor, QPInfo | None]:
         """Mean of the Gaussian per the gradient mode, the raw μ, and the mean projection's info."""

@@ -47,7 +47,6 @@ GAE), :mod:`~bilevel.rl.normalize` (observation / reward normalisation),
 
 from __future__ import annotations
 
-import math
 import time
 from collections.abc import Callable
 from typing import Any
@@ -60,6 +59,7 @@ from bilevel.rl import checkpoint
 from bilevel.rl.adam import Adam
 from bilevel.rl.config import PPOConfig
 from bilevel.rl.envs import BatchedEnv, index_context, map_context, stack_contexts
+from bilevel.rl.evaluation import evaluate_episodes
 from bilevel.rl.normalize import RewardScaler, RunningMeanStd
 from bilevel.rl.policy import BilevelPolicy, Context
 from bilevel.rl.rollout import Rollout, _ProjectionTally, compute_gae, explained_variance
@@ -429,28 +429,9 @@ class PPO:
         short episodes are not over-represented); normalisation statistics are frozen.
         Needs the env to report ``info["episode_metrics"]``.
         """
-        per_env = math.ceil(num_episodes / env.num_envs)
-        obs, context = env.reset(seed=seed)
-        counts = torch.zeros(env.num_envs, dtype=torch.long)
-        sums: dict[str, Tensor] = {}
         self.policy.eval()
-        while bool((counts < per_env).any()):
-            action = self.predict(obs, context, deterministic)
-            obs, _, terminated, truncated, context, info = env.step(action.to(env.device))
-            done = (terminated | truncated).cpu()
-            take = done & (counts < per_env)
-            if bool(take.any()):
-                if "episode_metrics" not in info:
-                    raise ValueError("PPO.evaluate needs an env reporting info['episode_metrics']")
-                for key, value in info["episode_metrics"].items():
-                    value = value.detach().cpu().to(torch.float64)
-                    sums[key] = sums.get(key, torch.zeros(env.num_envs, dtype=torch.float64))
-                    sums[key] += torch.where(take, value, torch.zeros_like(value))
-            counts += done.long()
-        total = per_env * env.num_envs
-        result = {key: float(value.sum() / total) for key, value in sums.items()}
-        result["episodes"] = float(total)
-        return result
+        return evaluate_episodes(lambda obs, context: self.predict(obs, context, deterministic),
+                                 env, num_episodes, seed, who="PPO.evaluate")
 
     # ------------------------------------------------------------------ checkpoints
     def state_dict(self) -> dict[str, Any]:
