@@ -32,7 +32,7 @@ import torch
 import yaml
 
 from .reference import compare
-from .train import build, make_layer, projection_samples
+from .train import algo_of, build, make_layer, projection_samples
 
 SOLVERS = ("CLARABEL", "OSQP", "SCS")
 BATCHES = (1, 16, 200)
@@ -44,7 +44,7 @@ def bench(run_dir: Path, actions: int = 400) -> dict[str, object]:
     cfg = yaml.safe_load((run_dir / "config.yaml").read_text())
     task, ppo, eval_env = build(cfg)
     blob = torch.load(run_dir / "checkpoints" / "last.pt", weights_only=True)
-    ppo.load_state_dict(blob["ppo"])
+    ppo.load_state_dict(blob[algo_of(cfg)])
     y, ctx = projection_samples(ppo, eval_env, actions, int(cfg["eval"]["seed"]) + 7)
     layer = make_layer(task, "detached")
     out: dict[str, object] = {"run": str(run_dir), "task": task.name, "actions": actions,
@@ -82,7 +82,7 @@ def samples(task_name: str | None, run_dir: Path | None, actions: int, seed: int
     source = "fresh policy (default config, untrained)"
     if run_dir is not None:
         blob = torch.load(run_dir / "checkpoints" / "last.pt", weights_only=True)
-        ppo.load_state_dict(blob["ppo"])
+        ppo.load_state_dict(blob[algo_of(cfg)])
         source = str(run_dir)
     y, ctx = projection_samples(ppo, eval_env, actions, int(cfg["eval"]["seed"]) + 7)
     ppo.env.close()

@@ -20,6 +20,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import yaml
 
 from .train import MODES
 
@@ -96,12 +97,21 @@ def _median(xs: list[float | None]) -> float | None:
     return float(np.median(xs)) if xs else None
 
 
+def _is_ppo(run_dir: Path) -> bool:
+    """Whether a run folder is a PPO run: this report's tables are PPO's (an ``algo=sac``
+    run shares the default ``runs/acrl/<task>/<mode>/`` folders)."""
+    config = yaml.safe_load((run_dir / "config.yaml").read_text()) \
+        if (run_dir / "config.yaml").exists() else {}
+    return (config or {}).get("algo", "ppo") == "ppo"
+
+
 def summarise(runs_root: Path, out: Path) -> dict[str, Any]:
     summary: dict[str, Any] = {}
     for task_dir in sorted(p for p in runs_root.iterdir() if p.is_dir()):
         task = task_dir.name
         for mode in MODES:
-            seeds = sorted(p for p in (task_dir / mode).glob("seed*") if (p / "eval.json").exists())
+            seeds = sorted(p for p in (task_dir / mode).glob("seed*")
+                           if (p / "eval.json").exists() and _is_ppo(p))
             if not seeds:
                 continue
             runs = [load_run(p) for p in seeds]

@@ -12,6 +12,12 @@ Modes: ``none`` (plain PPO; the adapter clips to the box, violations are counted
 ``detached`` (the projection is part of the environment: PPO + projection, the published
 PPO baseline of Lin et al.), ``straight_through``, ``implicit`` and ``implicit_penalty``
 (implicit + ``projection_coef``·‖z*(μ) − μ‖²).
+
+Upper levels (``algo``): ``ppo`` (:class:`~bilevel.rl.ppo.PPO`, the ``train`` settings)
+or ``sac`` (:class:`~bilevel.rl.sac.SAC`, the ``sac`` settings and ``sac_hidden``: the
+off-policy learner whose actor gradient crosses the projection, so that the gradient modes
+can differ; every mode but ``implicit_penalty``). With ``sac`` a ``metrics.csv`` row
+averages the iterations of ``log_every`` environment steps.
 """
 
 from __future__ import annotations
@@ -33,12 +39,17 @@ from tqdm import tqdm
 from bilevel import BallLayer, BilevelPolicy, GymVectorAdapter, QPLayer
 from bilevel.rl.config import PPOConfig
 from bilevel.rl.ppo import PPO
+from bilevel.rl.sac import SAC, window_mean
+from bilevel.rl.sac_config import SACConfig
+from bilevel.rl.sac_policy import BilevelActor
 
 from .monitor import ConstraintMonitor
 from .reference import compare
 from .tasks import Task, make_task
 
 MODES = ("none", "detached", "straight_through", "implicit", "implicit_penalty")
+ALGOS = ("ppo", "sac")
+Learner = PPO | SAC
 TIMING_KEYS = ("fps", "time/collect", "time/update", "wall_time_s",
                *PPO.PROJECTION_TIMING_KEYS)
 
@@ -47,6 +58,17 @@ def policy_gradient(mode: str) -> str:
     if mode not in MODES:
         raise ValueError(f"unknown mode {mode!r}; choose one of {MODES}")
     return "implicit" if mode == "implicit_penalty" else mode
+
+
+def algo_of(cfg: dict[str, Any]) -> str:
+    """The upper level of a configuration (``ppo`` for a run folder older than ``algo``)."""
+    algo = cfg.get("algo", "ppo")
+    if algo not in ALGOS:
+        raise ValueError(f"unknown algo {algo!r}; choose one of {ALGOS}")
+    if algo == "sac" and cfg["mode"] == "implicit_penalty":
+        raise ValueError("algo 'sac' has no projection penalty: mode 'implicit_penalty' is "
+                         "PPO's; use mode=implicit")
+    return algo
 
 
 def make_task_from(cfg: dict[str, Any]) -> Task:
@@ -67,12 +89,23 @@ def make_layer(task: Task, mode: str) -> Any:
     return BallLayer(gradient) if task.layer_kind == "ball" else QPLayer("native", gradient)
 
 
-def build(cfg: dict[str, Any]) -> tuple[Task, PPO, ConstraintMonitor]:
-    """Task, PPO (policy + training env) and evaluation env of a configuration."""
+def build(cfg: dict[str, Any]) -> tuple[Task, Learner, ConstraintMonitor]:
+    """Task, learner (PPO or SAC: policy + training env) and evaluation env of a
+    configuration."""
     mode = cfg["mode"]
     pmode = policy_gradient(mode)
     task = make_task_from(cfg)
     env = make_env(task, int(cfg["num_envs"]), mode)
+    eval_env = make_env(task, int(cfg["eval"]["episodes"]), mode)
+    if algo_of(cfg) == "sac":
+        actor = BilevelActor(
+            env.obs_dim, env.act_dim, None if pmode == "none" else task.lower,
+            gradient=pmode, layer=make_layer(task, mode), hidden=tuple(cfg["sac_hidden"]),
+            action_scale=env.env.action_high, aux_dim=task.aux_dim,
+        )
+        sac = SAC(actor, env, SACConfig(**cfg["sac"], seed=int(cfg["seed"])),
+                  projection_metrics=True)
+        return task, sac, eval_env
     policy = BilevelPolicy(
         env.obs_dim, env.act_dim, None if pmode == "none" else task.lower, gradient=pmode,
         layer=make_layer(task, mode), hidden=tuple(cfg["hidden"]),
@@ -81,17 +114,16 @@ def build(cfg: dict[str, Any]) -> tuple[Task, PPO, ConstraintMonitor]:
     coef = float(cfg["projection_coef"]) if mode == "implicit_penalty" else 0.0
     config = PPOConfig(**cfg["train"], seed=int(cfg["seed"]), projection_coef=coef)
     ppo = PPO(policy, env, config, projection_metrics=True)
-    eval_env = make_env(task, int(cfg["eval"]["episodes"]), mode)
     return task, ppo, eval_env
 
 
-def evaluate(ppo: PPO, env: ConstraintMonitor, episodes: int, seed: int) -> dict[str, Any]:
-    """Deterministic episodes (one per env copy), per-episode figures."""
+def evaluate(ppo: Learner, env: ConstraintMonitor, episodes: int, seed: int) -> dict[str, Any]:
+    """Deterministic episodes (one per env copy), per-episode figures (PPO or SAC)."""
     per_env = math.ceil(episodes / env.num_envs)
     obs, context = env.reset(seed=seed)
     done_count = torch.zeros(env.num_envs, dtype=torch.long)
     rows: list[dict[str, float]] = []
-    ppo.policy.eval()
+    (ppo.policy if isinstance(ppo, PPO) else ppo.actor).eval()
     while bool((done_count < per_env).any()):
         action = ppo.predict(obs, context, deterministic=True)
         obs, _, terminated, truncated, context, info = env.step(action)
@@ -112,13 +144,14 @@ def evaluate(ppo: PPO, env: ConstraintMonitor, episodes: int, seed: int) -> dict
 
 
 @torch.no_grad()
-def projection_samples(ppo: PPO, env: ConstraintMonitor, steps: int, seed: int
+def projection_samples(ppo: Learner, env: ConstraintMonitor, steps: int, seed: int
                        ) -> tuple[Tensor, Tensor | None]:
     """(sample, context) pairs of the policy's stochastic actions on fresh episodes."""
     obs, context = env.reset(seed=seed)
     ys, cs = [], []
     for _ in range(math.ceil(steps / env.num_envs)):
-        step = ppo.policy.act(ppo.normalize_obs(obs), context)
+        step = (ppo.policy.act(ppo.normalize_obs(obs), context) if isinstance(ppo, PPO)
+                else ppo.actor.act(obs.to(ppo.dtype), context))
         ys.append(step.sample.to(torch.float64))
         if context is not None:
             cs.append(context)
@@ -157,7 +190,7 @@ def _plot(evals: list[dict[str, float]], path: Path, title: str) -> None:
 # The integer settings and their smallest valid value (a key path into the configuration).
 INTEGER_SETTINGS = (("total_steps", 1), ("num_envs", 1), ("threads", 1), ("seed", 0),
                     ("eval.every", 1), ("eval.episodes", 1), ("eval.seed", 0),
-                    ("eval.bench_actions", 0))
+                    ("eval.bench_actions", 0), ("log_every", 1))
 
 
 def check_config(cfg: dict[str, Any]) -> None:
@@ -175,10 +208,11 @@ def check_config(cfg: dict[str, Any]) -> None:
             value = value[part]
         if isinstance(value, bool) or not isinstance(value, int) or value < low:
             raise ValueError(f"{key} must be an integer ≥ {low}, got {value!r}")
-    hidden = cfg["hidden"]
-    if not isinstance(hidden, list | tuple) or not hidden or not all(
-            isinstance(h, int) and not isinstance(h, bool) and h >= 1 for h in hidden):
-        raise ValueError(f"hidden must be a non-empty list of integers ≥ 1, got {hidden!r}")
+    for key in ("hidden", "sac_hidden"):
+        hidden = cfg[key]
+        if not isinstance(hidden, list | tuple) or not hidden or not all(
+                isinstance(h, int) and not isinstance(h, bool) and h >= 1 for h in hidden):
+            raise ValueError(f"{key} must be a non-empty list of integers ≥ 1, got {hidden!r}")
     for key, low in (("projection_coef", 0.0), ("init_log_std", -math.inf)):
         value = cfg[key]
         if isinstance(value, bool) or not isinstance(value, int | float) or not (
@@ -186,11 +220,25 @@ def check_config(cfg: dict[str, Any]) -> None:
             where = "a finite number" + ("" if low == -math.inf else f" ≥ {low:g}")
             raise ValueError(f"{key} must be {where}, got {value!r}")
     policy_gradient(cfg["mode"])
+    algo_of(cfg)
     make_task_from(cfg)
-    try:
-        PPOConfig(**cfg["train"], seed=int(cfg["seed"]))
-    except TypeError as exc:  # an unknown train.* key, or a value of the wrong type
-        raise ValueError(f"train: {exc}") from exc
+    for key, kind in (("train", PPOConfig), ("sac", SACConfig)):  # both, whichever runs
+        try:
+            kind(**cfg[key], seed=int(cfg["seed"]))
+        except TypeError as exc:  # an unknown key, or a value of the wrong type
+            raise ValueError(f"{key}: {exc}") from exc
+
+
+def _sac_window(sac: SAC, cfg: dict[str, Any], total: int) -> dict[str, float]:
+    """SAC iterations up to the next multiple of ``log_every`` steps (or ``total``),
+    averaged into one row (:func:`bilevel.rl.sac.window_mean`)."""
+    every = int(cfg["log_every"])
+    start = float(sac.global_step)
+    stop = min((sac.global_step // every + 1) * every, total)
+    rows = []
+    while sac.global_step < stop:
+        rows.append(sac.iterate())
+    return window_mean(rows, start)
 
 
 def run(cfg: dict[str, Any], run_dir: Path) -> dict[str, Any]:
@@ -206,15 +254,17 @@ def run(cfg: dict[str, Any], run_dir: Path) -> dict[str, Any]:
     torch.manual_seed(seed)
     (run_dir / "config.yaml").write_text(yaml.safe_dump(cfg, sort_keys=False))
     task, ppo, eval_env = build(cfg)
+    algo = algo_of(cfg)
     total, every = int(cfg["total_steps"]), int(cfg["eval"]["every"])
     episodes, eval_seed = int(cfg["eval"]["episodes"]), int(cfg["eval"]["seed"])
     ppo.total_steps = total
     metrics, timing, evals = [], [], []
     next_eval, start = every, time.perf_counter()
-    bar = tqdm(total=total, unit="step", desc=f"{task.name}/{cfg['mode']}/s{seed}",
+    name = cfg["mode"] if algo == "ppo" else f"{algo}/{cfg['mode']}"
+    bar = tqdm(total=total, unit="step", desc=f"{task.name}/{name}/s{seed}",
                mininterval=5.0, disable=not cfg.get("progress", True))
     while ppo.global_step < total:
-        stats = ppo.iterate()
+        stats = ppo.iterate() if isinstance(ppo, PPO) else _sac_window(ppo, cfg, total)
         stats["wall_time_s"] = time.perf_counter() - start
         metrics.append({k: v for k, v in stats.items() if k not in TIMING_KEYS})
         timing.append({"iteration": stats["iteration"], "steps": stats["steps"],
@@ -251,7 +301,7 @@ def run(cfg: dict[str, Any], run_dir: Path) -> dict[str, Any]:
     _plot(evals, run_dir / "learning_curve.png", f"{task.name} {cfg['mode']} seed {seed}")
     ckpt = run_dir / "checkpoints"
     ckpt.mkdir(exist_ok=True)
-    torch.save({"config": cfg, "ppo": ppo.state_dict()}, ckpt / "last.pt")
+    torch.save({"config": cfg, algo: ppo.state_dict()}, ckpt / "last.pt")
     ppo.env.close()
     eval_env.close()
     return {"run_dir": str(run_dir), "return": final["return"],

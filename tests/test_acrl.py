@@ -94,6 +94,43 @@ def test_examples_acrl_runs_end_to_end(tmp_path: Path, mode: str):
     assert "us_per_call" not in header and "fps" not in header  # wall times: timing.csv
 
 
+def test_examples_acrl_trains_sac_through_the_projection(tmp_path: Path):
+    """``algo=sac``: the off-policy upper level, the same run folder; the checkpoint holds
+    the SAC state (replay buffer included) under ``sac`` and loads into a fresh build."""
+    pytest.importorskip("mujoco")
+    from acrl.train import build
+
+    run_dir = tmp_path / "run"
+    cmd = [sys.executable, str(ROOT / "examples" / "acrl.py"), "task=r_l2", "algo=sac",
+           "mode=implicit", "total_steps=160", "num_envs=2", "sac.learning_starts=64",
+           "sac.batch_size=32", "sac_hidden=[32,32]", "log_every=32", "eval.every=80",
+           "eval.episodes=2", "eval.bench_actions=20", "progress=false",
+           f"hydra.run.dir={run_dir}"]
+    done = subprocess.run(cmd, cwd=tmp_path, capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr[-2000:]
+    final = json.loads((run_dir / "eval.json").read_text())
+    assert final["steps"] == 160 and final["violations"] == 0
+    rows = (run_dir / "metrics.csv").read_text().splitlines()
+    assert len(rows) == 1 + 5 and "loss/actor" in rows[0] and "fps" not in rows[0]
+    blob = torch.load(run_dir / "checkpoints" / "last.pt", weights_only=True)
+    _, sac, eval_env = build(blob["config"])
+    sac.load_state_dict(blob["sac"])
+    assert sac.global_step == 160 and len(sac.buffer) == 160
+    sac.env.close()
+    eval_env.close()
+
+
+def test_sac_refuses_the_ppo_only_penalty_mode(tmp_path: Path):
+    from acrl.bench import default_config
+    from acrl.train import run
+
+    cfg = default_config("r_l2", num_envs=1)
+    cfg.update(algo="sac", mode="implicit_penalty")
+    with pytest.raises(ValueError, match="no projection penalty"):
+        run(cfg, tmp_path / "x")
+    assert list(tmp_path.iterdir()) == []
+
+
 def test_bad_mode_exits_with_status_2(tmp_path: Path):
     done = subprocess.run([sys.executable, str(ROOT / "examples" / "acrl.py"), "mode=bogus",
                            f"hydra.run.dir={tmp_path / 'x'}"], cwd=tmp_path,
@@ -147,6 +184,10 @@ BAD_SETTINGS = [
     ("projection_coef", -1.0, "projection_coef must be a finite number ≥ 0, got -1.0"),
     ("mode", "bogus", "unknown mode 'bogus'"),
     ("train.num_steps", 0, "PPOConfig.num_steps must be a positive integer, got 0"),
+    ("algo", "bogus", "unknown algo 'bogus'"),
+    ("sac.batch_size", 0, "SACConfig.batch_size must be a positive integer, got 0"),
+    ("sac_hidden", [], "sac_hidden must be a non-empty list of integers ≥ 1, got []"),
+    ("log_every", 0, "log_every must be an integer ≥ 1, got 0"),
 ]
 
 

@@ -4,6 +4,7 @@ defaults:
   - _self_
 
 mode: detached          # none | detached | straight_through | implicit | implicit_penalty
+algo: ppo               # ppo (settings: train) | sac (settings: sac, sac_hidden; no implicit_penalty)
 projection_coef: 0.1    # weight of ||z*(mu) - mu||^2 in mode implicit_penalty (untuned)
 seed: 0
 threads: 1
@@ -31,6 +32,24 @@ train:                  # PPOConfig fields (CleanRL defaults, 2048 steps per rol
   ent_coef: 0.0
   vf_coef: 0.5
   max_grad_norm: 0.5
+
+sac:                    # SACConfig fields (algo=sac; CleanRL's sac_continuous_action)
+  buffer_size: 1000000
+  batch_size: 256
+  learning_starts: 5000
+  train_freq: 1
+  gradient_steps: 1
+  policy_frequency: 2
+  target_frequency: 1
+  gamma: 0.99
+  tau: 0.005
+  actor_lr: 3.0e-4
+  critic_lr: 1.0e-3
+  alpha: 0.2
+  autotune: true
+  alpha_lr: 1.0e-3
+sac_hidden: [256, 256]  # actor and twin critics of algo=sac
+log_every: 1000         # algo=sac: environment steps per metrics.csv row
 
 hydra:
   run:
