@@ -1,5 +1,6 @@
-"""Constrained bilevel learning: an upper level learned by policy gradient whose actions
-pass through a differentiable lower-level QP. Nothing here knows about robots.
+"""Constrained bilevel learning: an upper level learned by policy gradient (PPO) or
+off-policy (SAC) whose actions pass through a differentiable lower-level QP. Nothing here
+knows about robots.
 
 ``NLSLayer`` (nonlinear least-squares lower levels) needs the optional theseus-ai extra;
 importing :mod:`bilevel` does not.
@@ -17,10 +18,14 @@ from bilevel.rl.config import PPOConfig
 from bilevel.rl.envs import BatchedEnv, GymVectorAdapter
 from bilevel.rl.policy import BilevelPolicy, Evaluation, PolicyStep
 from bilevel.rl.ppo import PPO
+from bilevel.rl.sac import SAC
+from bilevel.rl.sac_config import SACConfig
+from bilevel.rl.sac_policy import BilevelActor
 
 __all__ = [
     "QP", "QPLayer", "QPInfo", "LowerLevel", "BilevelPolicy", "PolicyStep", "Evaluation",
     "NLSProblem", "NLSLayer", "NLSInfo", "TheseusNotInstalled",
-    "PPO", "PPOConfig", "BatchedEnv", "GymVectorAdapter", "BallLayer", "BallProblem",
+    "PPO", "PPOConfig", "SAC", "SACConfig", "BilevelActor", "BatchedEnv", "GymVectorAdapter",
+    "BallLayer", "BallProblem",
     "SOLVED", "RELAXED", "FAILED", "STATUS_NAMES",
 ]

@@ -1,2 +1,3 @@
-"""The upper level: the bilevel policy, PPO and the vectorised environment adapters.
+"""The upper level: the bilevel policy, PPO, SAC (the off-policy upper level) and the
+vectorised environment adapters.
 """
