@@ -20,7 +20,7 @@ pytest.importorskip("gymnasium")
 torch.set_num_threads(1)
 
 P, T_MAX = 2.0, 2.0
-THRESHOLD = -800.0  # mean deterministic return over 5 episodes (random: ≈ −1,200)
+THRESHOLD = -800.0  # mean deterministic return over 5 episodes (uniform random: −1,374)
 
 
 def power_limit(y: torch.Tensor, omega: torch.Tensor) -> QP:
@@ -68,7 +68,8 @@ def test_random_projected_policy_is_below_the_threshold():
 
 
 def test_sac_implicit_learns_pendulum_under_a_power_limit():
-    """6k steps (≈ 20–30 s on one core): −534 at seed 0 against ≈ −1,165 untrained."""
+    """6k steps (17–19 s on one core): −534 at seed 0, −1,165 untrained (same episodes);
+    at 10k steps (the slow test) detached −437, straight-through −446, implicit −451."""
     sac, _ = train("implicit", 6000)
     executed = []
 
