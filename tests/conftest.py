@@ -22,6 +22,13 @@ if "BLCT_TEST_CACHE" not in os.environ:
     atexit.register(shutil.rmtree, os.environ["BLCT_TEST_CACHE"], ignore_errors=True)
 os.environ["BLCT_CACHE"] = os.environ["BLCT_TEST_CACHE"]
 
+# MuJoCo reads its GL backend (MUJOCO_GL) once, at its first import, which a test module may
+# do before any blct code runs: pick it now, as blct.physics.require_mujoco would (headless:
+# egl where libEGL is found, else osmesa), so the rendering tests see the same GL as a run.
+from blct.physics import choose_gl  # noqa: E402
+
+choose_gl()
+
 try:
     from hypothesis import HealthCheck, settings
 except ImportError:  # hypothesis is a dev extra; the fuzz suites skip without it

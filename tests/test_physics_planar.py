@@ -8,7 +8,6 @@ checkpoints (``runs/readme``) and skips without them."""
 from __future__ import annotations
 
 import json
-import os
 import sys
 from pathlib import Path
 
@@ -41,8 +40,6 @@ def test_missing_mujoco_names_the_install_command(monkeypatch, capsys):
     assert INSTALL_HINT in capsys.readouterr().err
 
 
-if "DISPLAY" not in os.environ:  # headless: EGL offscreen (as blct.physics.require_mujoco)
-    os.environ.setdefault("MUJOCO_GL", "egl")
 mujoco = pytest.importorskip("mujoco")
 
 from blct.config import SimParams  # noqa: E402

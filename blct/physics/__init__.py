@@ -20,16 +20,63 @@ from types import ModuleType
 INSTALL_HINT = "pip install -e '.[physics]'  (or: bash scripts/setup.sh)"
 
 
+#: ``(ok, message)`` of :func:`gl_status`, once per process.
+_GL_STATUS: tuple[bool, str] | None = None
+
+
+def choose_gl() -> str:
+    """The OpenGL backend (``MUJOCO_GL``) this process's MuJoCo renders with, chosen here
+    where nobody did: MuJoCo reads ``MUJOCO_GL`` once, when ``mujoco`` is first imported,
+    so this is called before that (by :func:`require_mujoco`, and by the test suite's
+    conftest). A ``MUJOCO_GL`` that is set, or a display (``DISPLAY``: MuJoCo's default,
+    glfw), is kept; headless, ``egl`` where ``libEGL`` is found (Mesa's EGL renders on
+    the CPU machines here), else ``osmesa`` where ``libOSMesa`` is (software GL), else
+    ``egl`` (whose failure :func:`gl_status` then reports). Returns the backend ("" for
+    MuJoCo's default)."""
+    import os
+
+    if "mujoco" in sys.modules or "MUJOCO_GL" in os.environ or "DISPLAY" in os.environ:
+        return os.environ.get("MUJOCO_GL", "")
+    import ctypes.util
+
+    backend = "egl"
+    if ctypes.util.find_library("EGL") is None and ctypes.util.find_library("OSMesa"):
+        backend = "osmesa"
+    os.environ["MUJOCO_GL"] = backend
+    return backend
+
+
+def gl_status() -> tuple[bool, str]:
+    """Whether MuJoCo can make an offscreen GL context in this process: ``(True,
+    "MUJOCO_GL=<backend>")``, or ``(False, <why not>)``. Tried once per process (a small
+    context made and freed)."""
+    global _GL_STATUS
+    if _GL_STATUS is None:
+        import os
+
+        mujoco = require_mujoco()
+        backend = os.environ.get("MUJOCO_GL", "") or "default (glfw)"
+        try:
+            ctx = mujoco.GLContext(16, 16)
+            try:
+                ctx.make_current()
+            finally:
+                ctx.free()
+            _GL_STATUS = (True, f"MUJOCO_GL={backend}")
+        except Exception as exc:  # ImportError, RuntimeError, GL errors: all say "no GL"
+            hint = (" (osmesa needs libOSMesa; egl needs libEGL, e.g. Mesa's; glfw a "
+                    "display; set MUJOCO_GL before the first import of mujoco)")
+            _GL_STATUS = (False, f"MUJOCO_GL={backend}: {type(exc).__name__}: {exc}{hint}")
+    return _GL_STATUS
+
+
 def require_mujoco() -> ModuleType:
     """``import mujoco``, or an ImportError saying how to install it.
 
-    Without a display and without ``MUJOCO_GL`` set, selects ``MUJOCO_GL=egl`` first (the
-    headless offscreen backend that works here; osmesa needs libOSMesa, glfw a display),
-    so the GIFs of :mod:`blct.physics.render` can render; set ``MUJOCO_GL`` to override."""
-    import os
-
-    if "DISPLAY" not in os.environ and "mujoco" not in sys.modules:
-        os.environ.setdefault("MUJOCO_GL", "egl")
+    Picks the offscreen GL backend first (:func:`choose_gl`: ``egl`` headless where
+    ``libEGL`` is found, else ``osmesa``), so the GIFs of :mod:`blct.physics.render` and
+    :mod:`blct.physics.walking.render` can render; set ``MUJOCO_GL`` to override."""
+    choose_gl()
     try:
         import mujoco
     except ImportError as e:  # pragma: no cover - depends on the environment

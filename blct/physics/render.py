@@ -56,9 +56,11 @@ def mujoco_frames(layout: Layout, states: Sequence[np.ndarray], sim: SimParams |
     return frames
 
 
-def topdown_frames(layout: Layout, states: Sequence[np.ndarray], sim: SimParams | None = None,
-                   size: int = 320) -> list[np.ndarray]:
-    """The top-down renderer's frames (:func:`blct.viz.render.render_frame`) of ``states``."""
+def topdown_frames(layout: Layout, states: Sequence[np.ndarray] | np.ndarray,
+                   sim: SimParams | None = None, size: int = 320,
+                   title: str = "MuJoCo planar") -> list[np.ndarray]:
+    """The top-down renderer's frames (:func:`blct.viz.render.render_frame`) of ``states``,
+    each titled ``title`` and its time."""
     from blct import scenarios
     from blct.sim.simulator import DQCTSim
     from blct.viz.render import render_frame
@@ -68,7 +70,7 @@ def topdown_frames(layout: Layout, states: Sequence[np.ndarray], sim: SimParams 
     trail = np.asarray(states, np.float64)
     dt = holder.params.dt
     return [render_frame(holder, state=st, trail=trail[: i + 1], instance=0, size=(size, size),
-                         title=f"MuJoCo planar   t = {i * dt:.1f} s")
+                         title=f"{title}   t = {i * dt:.1f} s")
             for i, st in enumerate(trail)]
 
 

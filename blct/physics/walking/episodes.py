@@ -59,6 +59,12 @@ class EpisodeResult:
     max_tilt: float
     final_distance: float
     touched: str = ""  # the body that touched a wall first (collisions)
+    # the smallest distance of any robot geom or the payload to a wall over the episode
+    # (m; MuJoCo's geometry at every control tick, the start pose included; negative:
+    # penetration) and the share of its decision steps in which some geom came within
+    # blct.worlds.NEAR_WALL (0.10 m) of a wall
+    min_clearance: float = math.inf
+    near_wall_share: float = 0.0
 
     @property
     def outcome(self) -> str:
@@ -80,12 +86,19 @@ class WalkingTeams:
     get one dict per decision step: the state before it, each robot's own-frame command
     ``(2, 3)`` and the velocity it then executed ``(2, 3)``. After an episode,
     :attr:`link_error_max`, :attr:`min_height`, :attr:`max_tilt` and each team's
-    ``touched`` say how it went.
+    ``touched`` say how it went. Clearance (:meth:`clearance`, and each
+    :class:`~blct.worlds.Step`'s: the smallest over the step's control ticks) is MuJoCo's
+    distance of any robot geom or the payload to a wall
+    (:class:`~blct.physics.walking.clearance.WallClearance`), so the loop's minimum
+    clearance is over every control tick and its near-wall share counts the decision
+    steps in which a geom came within :data:`blct.worlds.NEAR_WALL`. ``film`` ``> 0``
+    keeps each team's ``qpos`` at its start, every ``film`` control ticks and at its end
+    in :attr:`film` (what :mod:`blct.physics.walking.render` draws).
     """
 
     def __init__(self, teams: Sequence[WalkingTeam], goals: np.ndarray,
                  sim: SimParams | None = None, layouts: Sequence[Layout] | None = None,
-                 traces: Sequence[list[dict]] | None = None) -> None:
+                 traces: Sequence[list[dict]] | None = None, film: int = 0) -> None:
         self.teams = list(teams)
         n = len(self.teams)
         self.goals = np.asarray(goals, dtype=float).reshape(n, 2)
@@ -108,14 +121,21 @@ class WalkingTeams:
         self.max_tilt = np.zeros(n)
         self._flags = {k: np.zeros(n, bool) for k in ("success", "collision", "fall",
                                                       "timeout")}
+        self.film_every = int(film)
+        if isinstance(film, bool) or self.film_every < 0:
+            raise ValueError(f"film must be an int >= 0 (control ticks), got {film!r}")
+        #: with ``film``: each team's ``qpos`` at its start and every ``film`` control ticks
+        self.film: list[list[np.ndarray]] | None = \
+            [[] for _ in range(n)] if self.film_every else None
+        self._tick = np.zeros(n, int)
 
     @classmethod
     def on(cls, layouts: Sequence[Layout], params: TeamWorldParams | None = None,
-           sim: SimParams | None = None) -> WalkingTeams:
+           sim: SimParams | None = None, film: int = 0) -> WalkingTeams:
         """A team of ``params`` (default :class:`TeamWorldParams`) on each of ``layouts``."""
         p = params or TeamWorldParams()
         return cls([WalkingTeam(lay.walls, lay.start, p) for lay in layouts],
-                   np.stack([lay.goal for lay in layouts]), sim, layouts)
+                   np.stack([lay.goal for lay in layouts]), sim, layouts, film=film)
 
     @property
     def num_envs(self) -> int:
@@ -144,6 +164,9 @@ class WalkingTeams:
             self._state[i] = team.state()
             if self.traces is not None:
                 self.traces[i].clear()
+            if self.film is not None:
+                self.film[i][:] = [team.data.qpos.copy()]
+        self._tick[:] = 0
         for a in (self._velocity, self._last, self._t, self._length, self.link_error_max,
                   self.max_tilt):
             a[...] = 0.0
@@ -185,19 +208,9 @@ class WalkingTeams:
                                          self.robot_velocity().to(dt))
 
     def clearance(self) -> np.ndarray:
-        return np.array([self._clearance(i) for i in range(self.num_envs)])
-
-    def _clearance(self, i: int) -> float:
-        """Smallest distance of team ``i``'s kinematic footprint to a wall, at its pose."""
-        from blct.model.geometry import box_box_signed_distance
-        from blct.model.kinematics import team_boxes
-
-        team = self.teams[i]
-        bodies = team_boxes(torch.as_tensor(self._state[i:i + 1]), team.params.team)
-        walls = torch.as_tensor(team.walls, dtype=torch.float64)
-        if walls.shape[0] == 0:
-            return math.inf
-        return float(box_box_signed_distance(bodies[0, :, None], walls[None]).min())
+        """``(N,)`` each team's smallest robot-geom or payload distance to a wall now (m),
+        from MuJoCo's geometry (:class:`~blct.physics.walking.clearance.WallClearance`)."""
+        return np.array([t.clearance(t.data) for t in self.teams])
 
     def step(self, action: torch.Tensor, active: np.ndarray) -> Step:
         """Each running team saturates its command (as the kinematic simulator does), splits
@@ -218,6 +231,10 @@ class WalkingTeams:
                 world.tick(cmds)
                 if not f["collision"][i] and team.in_collision():
                     f["collision"][i] = True
+                clear[i] = min(clear[i], team.clearance(team.data))
+                self._tick[i] += 1
+                if self.film is not None and self._tick[i] % self.film_every == 0:
+                    self.film[i].append(team.data.qpos.copy())
                 for s in world.states():
                     self.min_height[i] = min(self.min_height[i], float(s.pos[2]))
                     self.max_tilt[i] = max(self.max_tilt[i], s.tilt)
@@ -241,7 +258,8 @@ class WalkingTeams:
                 f["success"][i] = success and not collision and not fall
                 f["fall"][i] = fall and not collision
                 f["timeout"][i] = not (success or collision or fall)
-            clear[i] = self._clearance(int(i))
+                if self.film is not None and self._tick[i] % self.film_every:
+                    self.film[i].append(team.data.qpos.copy())  # the end pose too
         return Step(done=done, reached=self._state.copy(), clearance=clear)
 
     def outcome(self) -> Outcome:
@@ -274,6 +292,9 @@ def walk(world: WalkingTeams, controller: Controller | MeasuredController,
     wall = time.perf_counter() - t_wall
     falls = np.zeros(world.num_envs, bool) if r.fall is None else r.fall
     end = world.state.numpy()
+    n = world.num_envs
+    clear = np.full(n, math.inf) if r.min_clearance is None else r.min_clearance
+    near = np.zeros(n) if r.near_wall is None else r.near_wall
     return [EpisodeResult(
         success=bool(r.success[i]), collision=bool(r.collision[i]), fall=bool(falls[i]),
         timeout=bool(r.timeout[i]), execution_time=float(r.execution_time[i]),
@@ -282,7 +303,8 @@ def walk(world: WalkingTeams, controller: Controller | MeasuredController,
         wall_s=wall, min_height=float(world.min_height[i]),
         max_tilt=float(world.max_tilt[i]),
         final_distance=float(np.hypot(*(end[i, :2] - world.goals[i]))),
-        touched=team.touched if r.collision[i] else "")
+        touched=team.touched if r.collision[i] else "",
+        min_clearance=float(clear[i]), near_wall_share=float(near[i]))
         for i, team in enumerate(world.teams)], r
 
 

@@ -6,9 +6,11 @@
 One process, one instance after another (each builds its own MuJoCo model with that
 instance's walls); the per-instance outcomes (success / collision / fall / timeout,
 execution time, path length, planning time, how well the ball joints held, the trunks'
-lowest height and largest tilt, wall-clock time) and the summary are rewritten to
-``results/physics/walking/<scenario>-<run name>.json`` after every instance, so an
-interrupted evaluation keeps what it finished (``--resume`` goes on from there).
+lowest height and largest tilt, the smallest distance of any robot geom or the payload to
+a wall and the share of decision steps within 10 cm of one, wall-clock time) and the
+summary are rewritten to ``results/physics/walking/<scenario>-<run name>.json`` after
+every instance, so an interrupted evaluation keeps what it finished (``--resume`` goes on
+from there).
 """
 
 from __future__ import annotations
@@ -25,6 +27,7 @@ import numpy as np
 
 from blct.physics.walking.episodes import EpisodeResult, run_episode
 from blct.physics.walking.team import TeamWorldParams, WalkingTeam
+from blct.scenarios import SPLITS
 
 
 def summary(rows: list[dict[str, Any]]) -> dict[str, Any]:
@@ -38,6 +41,8 @@ def summary(rows: list[dict[str, Any]]) -> dict[str, Any]:
     def mean(key: str, over: list[dict[str, Any]]) -> float:
         return float(np.mean([r[key] for r in over])) if over else math.nan
 
+    clear = [float(r["min_clearance"]) for r in rows if "min_clearance" in r]
+    near = [float(r["near_wall_share"]) for r in rows if "near_wall_share" in r]
     steps = sum(r["steps"] for r in rows)
     wall = sum(r["wall_s"] for r in rows)
     kin = [r for r in rows if r.get("kinematic_success") is not None]
@@ -52,6 +57,12 @@ def summary(rows: list[dict[str, Any]]) -> dict[str, Any]:
         "path_length_m": mean("path_length", ok),
         "planning_time_per_episode_s": mean("planning_time", ok),
         "link_error_max_m": max(r["link_error_max"] for r in rows),
+        # MuJoCo's smallest robot-geom / payload distance to a wall per episode: its median
+        # and minimum over the episodes, and the mean share of decision steps within
+        # blct.worlds.NEAR_WALL (NaN for rows written before these were measured)
+        "min_clearance_median_m": float(np.median(clear)) if clear else math.nan,
+        "min_clearance_min_m": float(np.min(clear)) if clear else math.nan,
+        "near_wall_share": float(np.mean(near)) if near else math.nan,
         "control_steps_per_second": steps / wall if wall else math.nan,
         # NaN where no row has the kinematic world's outcome (e.g. the planners)
         "kinematic_agreement": (sum((r["outcome"] == "success") == r["kinematic_success"]
@@ -67,7 +78,7 @@ def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("run", help="a run folder (its checkpoint) or checkpoint file")
     ap.add_argument("--scenario", default="left")
-    ap.add_argument("--split", default="standard")
+    ap.add_argument("--split", default="standard", choices=SPLITS)
     ap.add_argument("--start", type=int, default=0)
     ap.add_argument("--count", type=int, default=100)
     ap.add_argument("--out", default=None, help="JSON path (default results/physics/"

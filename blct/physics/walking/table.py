@@ -18,13 +18,20 @@ measured state and velocities):
   :class:`blct.physics.world.PlanarTeams` offers them).
 
 Outcomes success / collision / fall / timeout (the walking world's rules), execution time,
-path length and planning time (the decisions' wall time plus the planners' query).
+path length, planning time (the decisions' wall time plus the planners' query) and the
+margins: each episode's minimum clearance — the smallest distance of any robot geom or the
+payload to a wall, MuJoCo's geometry at every control tick
+(:class:`~blct.physics.walking.clearance.WallClearance`) — median and minimum over the
+episodes, and the share of decision steps with a geom within 10 cm of a wall.
 Writes into ``out``, with the planar table's and :mod:`blct.experiments.compare`'s writers:
-``table1.md`` / ``.csv`` / ``.tex``, ``fig3_boxplots.png``, ``per_instance/<scenario>-
-<method>.json`` (:mod:`blct.physics.walking.evaluate`'s rows and ``summary``, rewritten
-after every instance, so an interrupted run keeps what it finished; ``resume`` goes on from
-there), ``gifs/left-<method>.gif`` (test instance 0 of ``left``, top-down) and
-``summary.json``. ``workers`` processes walk the instances in parallel.
+``table1.md`` / ``.csv`` / ``.tex`` (the margins a section, rows and a second table),
+``fig3_boxplots.png``, ``per_instance/<scenario>-<method>.json``
+(:mod:`blct.physics.walking.evaluate`'s rows and ``summary``, rewritten after every
+instance, so an interrupted run keeps what it finished; ``resume`` goes on from there),
+``gifs/<scenario>-<method>.gif`` (every scenario's test instance 0, rendered by MuJoCo:
+:mod:`blct.physics.walking.render`, top-down where no GL context can be made) and
+``summary.json``. ``workers`` processes walk the instances in parallel; ``split`` picks
+the test split (``standard`` or ``hard``).
 """
 
 from __future__ import annotations
@@ -44,7 +51,8 @@ from blct.physics.walking.team import TeamWorldParams
 from blct.worlds import EvalResult, TeamDecisions
 
 WORLD = "mujoco_walking"
-GIF_SCENARIO = "left"
+#: The GIFs' frame period in control ticks (10: one frame per decision, 10 fps).
+FILM_TICKS = 10
 _CACHE: dict[tuple, Any] = {}  # per process: controllers and warmed-up planners
 
 
@@ -76,14 +84,15 @@ def planned_controller(method: str, layout: scenarios.Layout) -> tuple[Any, floa
     return planned, float(planned.planning_time[0]), bool(planned.plans[0].success)
 
 
-def walk_instance(job: tuple) -> tuple[dict[str, Any], np.ndarray | None]:
+def walk_instance(job: tuple) -> tuple[dict[str, Any], dict[str, Any] | None]:
     """One episode: ``job = (method, index, layout, checkpoint, params, fallback, record)``
-    → (:mod:`blct.physics.walking.evaluate`'s per-instance row, the measured states when
-    ``record``)."""
+    → (:mod:`blct.physics.walking.evaluate`'s per-instance row, and when ``record`` the
+    film of it: ``{"qpos": the model's qpos every FILM_TICKS control ticks, "states": the
+    measured poses, "dt": the film's period}``)."""
     from blct.experiments.methods import LEARNED
 
     method, index, lay, checkpoint, params, fallback, record = job
-    world = WalkingTeams.on([lay], params)
+    world = WalkingTeams.on([lay], params, film=FILM_TICKS if record else 0)
     extra: dict[str, Any] = {}
     controller: Any
     if method in LEARNED:
@@ -101,7 +110,10 @@ def walk_instance(job: tuple) -> tuple[dict[str, Any], np.ndarray | None]:
     res.planning_time += query
     row = {"index": int(index), "outcome": res.outcome, "solvable": bool(lay.solvable),
            "kinematic_success": None, **dataclasses.asdict(res), **extra}
-    return row, result.trajectories[0] if record else None
+    if not record or world.film is None:
+        return row, None
+    dt = FILM_TICKS * world.teams[0].world.control_dt
+    return row, {"qpos": world.film[0], "states": result.trajectories[0], "dt": dt}
 
 
 def as_result(rows: Sequence[dict[str, Any]], scenario: str, solvable: np.ndarray
@@ -145,9 +157,9 @@ def run_walking_comparison(
     from blct.experiments.run_eval import json_safe
     from blct.experiments.solvability import load_solvability, solvable_tags
     from blct.experiments.tables import method_metrics
-    from blct.physics.render import episode_gif
     from blct.physics.table import resolve_runs, write_table_one
     from blct.physics.walking.evaluate import _kinematic_success, summary
+    from blct.physics.walking.render import walking_gif
 
     if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
         raise ValueError(f"workers must be an int ≥ 1, got {workers!r}")
@@ -167,6 +179,7 @@ def run_walking_comparison(
     results: dict[str, dict[str, EvalResult]] = {m: {} for m in methods}
     walked: dict[str, dict[str, Any]] = {m: {} for m in methods}
     falls: dict[str, dict[str, np.ndarray]] = {m: {} for m in methods}
+    gif_s: dict[str, dict[str, float]] = {m: {} for m in methods}
     count = 0
     try:
         for s in scen:
@@ -183,28 +196,35 @@ def run_walking_comparison(
                 if resume and path.is_file():
                     old = json.loads(path.read_text())
                     rows = [r for r in old["per_instance"] if r["index"] < len(layouts)]
-                    before = {k: old[k] for k in ("gif", "gif_renderer", "wall_time_s")
+                    before = {k: old[k] for k in ("gif", "gif_renderer", "gif_reason",
+                                                  "wall_time_s")
                               if k in old}
                 done = {r["index"] for r in rows}
-                record = gifs and s == GIF_SCENARIO
-                jobs = [(m, i, lay, ckpt, params, fallback, record and i == 0)
+                jobs = [(m, i, lay, ckpt, params, fallback, gifs and i == 0)
                         for i, lay in enumerate(layouts) if i not in done]
                 t0 = time.perf_counter()
                 mapped = pool.map(walk_instance, jobs) if pool else map(walk_instance, jobs)
                 info: dict[str, Any] = {"checkpoint": None if ckpt is None else str(ckpt),
                                         "fallback": fallback if ckpt else None,
                                         **before}
-                for row, states in mapped:
+                for row, film in mapped:
                     if kin is not None:
                         row["kinematic_success"] = bool(kin[row["index"]])
                     rows.append(row)
                     rows.sort(key=lambda r: r["index"])
                     _write(path, s, m, split, params, info, rows)
-                    if states is not None:
-                        g = episode_gif(layouts[0], states, out / "gifs" / f"{s}-{m}.gif",
-                                        renderer="topdown")
-                        info["gif"] = str(Path("gifs") / f"{s}-{m}.gif")
-                        info["gif_renderer"] = g["renderer"]
+                    if film is not None:
+                        name = Path("gifs") / f"{s}-{m}.gif"
+                        g = walking_gif(layouts[0], film["qpos"], film["states"], out / name,
+                                        params, gif_title(s, m, split), film["dt"])
+                        info.update(gif=str(name), gif_renderer=g["renderer"])
+                        info.pop("gif_reason", None)
+                        if g["reason"]:
+                            info["gif_reason"] = g["reason"]
+                        gif_s[m][s] = round(g["seconds"], 2)
+                        log(f"{s:8s} {m:8s} {name}: {g['frames']} frames, {g['renderer']}"
+                            f"{' (' + g['reason'] + ')' if g['reason'] else ''}, "
+                            f"{g['seconds']:.1f} s")
                 info["wall_time_s"] = before.get("wall_time_s", 0.0) + time.perf_counter() - t0
                 _write(path, s, m, split, params, info, rows)
                 results[m][s] = as_result(rows, s, verified)
@@ -214,7 +234,9 @@ def run_walking_comparison(
                 log(f"{s:8s} {m:8s} success {mm['success']:.2f} collision "
                     f"{mm['collision']:.2f} fall {w['fall_rate']:.2f} timeout "
                     f"{mm['timeout']:.2f} execution {mm['execution_s']:.2f} s length "
-                    f"{mm['length_m']:.2f} m [{info['wall_time_s']:.1f} s, "
+                    f"{mm['length_m']:.2f} m clearance {w['min_clearance_median_m']:.3f} "
+                    f"(min {w['min_clearance_min_m']:.3f}) m, within 10 cm "
+                    f"{100 * w['near_wall_share']:.0f}% [{info['wall_time_s']:.1f} s, "
                     f"{w['control_steps_per_second']:.0f} steps/s per process]")
     finally:
         if pool is not None:
@@ -229,16 +251,35 @@ def run_walking_comparison(
         "instances. Planning time per episode on one thread: the decisions' wall time "
         "(planners: + query). RL and BLCT through the onboard controller "
         f"(blct.controller, fallback {fallback!r}), A* and RRT* through the shared tracker; "
-        "every command from MuJoCo's measured state, at 10 Hz.\n\n", falls)
+        "every command from MuJoCo's measured state, at 10 Hz.\n\n", falls,
+        margins={m: {s: margin_metrics(walked[m][s]) for s in walked[m]} for m in methods})
     doc = json_safe({
         "world": WORLD, "params": dataclasses.asdict(params), "scenarios": scen,
         "split": split, "methods": list(methods),
         "instances": instances or scenarios.TEST_SET_SIZE, "threads": 1, "workers": workers,
-        "wall_time_s": round(wall, 1),
+        "wall_time_s": round(wall, 1), "gif_seconds": gif_s,
         "results": {m: {s: {**method_metrics(results[m][s]), **walked[m][s]}
                         for s in results[m]} for m in methods}})
     (out / "summary.json").write_text(json.dumps(doc, indent=1))
     return doc
+
+
+def margin_metrics(summary: Mapping[str, Any]) -> dict[str, float]:
+    """The walking table's outcome and margin columns of one method and scenario, from
+    :func:`blct.physics.walking.evaluate.summary`'s figures."""
+    return {"collision": summary["collision_rate"], "fall": summary["fall_rate"],
+            "timeout": summary["timeout_rate"],
+            **{k: summary[k] for k in ("min_clearance_median_m", "min_clearance_min_m",
+                                       "near_wall_share")}}
+
+
+def gif_title(scenario: str, method: str, split: str = "standard") -> str:
+    """A walking GIF's title: the world, the scenario (and a split other than the
+    standard one) and the method."""
+    from blct.experiments.paper import LABELS
+
+    where = scenario if split == "standard" else f"{scenario} ({split})"
+    return f"MuJoCo walking: {where}, {LABELS.get(method, method)}"
 
 
 def _world(p: TeamWorldParams) -> str:

@@ -25,6 +25,7 @@ import numpy as np
 from blct.config import TeamParams
 from blct.model import kinematics
 from blct.physics import require_mujoco
+from blct.physics.walking.clearance import WallClearance
 from blct.physics.walking.model import JointPD, add_floor, attach_robot
 from blct.physics.walking.trot import TrotParams
 from blct.physics.walking.world import WalkingWorld, read_state
@@ -123,7 +124,8 @@ class WalkingTeam:
         self.payload_qpos = int(m.jnt_qposadr[m.body_jntadr[self.payload]])
         self.sites = [(m.site(f"payload_{r}joint").id, m.site(f"{r}mount").id)
                       for r in ("r1_", "r2_")]
-        walls_ids = {m.geom(f"wall{i}").id for i in range(len(walls))}
+        wall_list = [m.geom(f"wall{i}").id for i in range(len(walls))]
+        walls_ids = set(wall_list)
         if params.collision not in ("all", "body"):
             raise ValueError(f"TeamWorldParams.collision must be 'all' or 'body', got "
                              f"{params.collision!r}")
@@ -132,6 +134,9 @@ class WalkingTeam:
             movers.update(int(g) for g in h.geoms if params.collision == "all"
                           or m.geom_bodyid[g] == h.trunk)
         self._walls, self._movers = walls_ids, movers
+        every = {m.geom("payload").id} | {int(g) for h in self.world.handles for g in h.geoms}
+        #: the smallest distance of any robot geom or the payload to a wall, now (m)
+        self.clearance = WallClearance(m, sorted(every), wall_list, self.walls)
         self.touched = ""
         self._mujoco = mujoco
 

@@ -1,0 +1,165 @@
+"""GIFs of walking episodes rendered by MuJoCo: the two Go1s trotting with the payload
+between the corridor walls.
+
+An episode run with ``film`` (:class:`~blct.physics.walking.episodes.WalkingTeams`) keeps
+the team model's ``qpos`` every few control ticks; :func:`walking_frames` replays them in a
+fresh ``MjData`` of the same model (positions only, ``mj_kinematics``: nothing is
+simulated again) and renders each offscreen with a camera that follows the payload from
+behind and above its direction of travel, walls made translucent so the legs stay in sight
+where the camera looks over a wall. Each frame carries a title bar (world, scenario,
+method, simulated time). :func:`walking_gif` writes the GIF, and where no GL context can
+be made (:func:`blct.physics.gl_status`) falls back to the project's top-down drawing of
+the measured poses (:func:`blct.physics.render.topdown_frames`), logging why and saying so
+in its result (``"renderer": "topdown"``, ``"reason"``).
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from blct.physics.walking.team import TeamWorldParams, team_spec
+from blct.scenarios import Layout
+
+log = logging.getLogger(__name__)
+
+#: Frame size (width, height) in pixels.
+SIZE = (320, 240)
+#: World name in the titles.
+WORLD_TITLE = "MuJoCo walking"
+
+
+class FollowCamera:
+    """A free camera ``distance`` m from the payload, ``elevation`` degrees above the
+    horizontal, behind it along the direction from the team's start to its goal (turned
+    towards the payload's recent heading of travel at ``turn`` per frame)."""
+
+    def __init__(self, mujoco: Any, start: np.ndarray, goal: np.ndarray,
+                 distance: float = 3.2, elevation: float = -58.0, turn: float = 0.15) -> None:
+        self.cam = mujoco.MjvCamera()
+        self.cam.type = mujoco.mjtCamera.mjCAMERA_FREE
+        self.cam.distance, self.cam.elevation = distance, elevation
+        d = np.asarray(goal, float)[:2] - np.asarray(start, float)[:2]
+        self.azimuth = math.degrees(math.atan2(d[1], d[0]))
+        self.turn = turn
+        self.lookat: np.ndarray | None = None
+
+    def follow(self, payload: np.ndarray) -> Any:
+        """The camera for the payload at ``payload (3,)``."""
+        target = np.array([payload[0], payload[1], 0.25])
+        if self.lookat is not None:
+            step = target[:2] - self.lookat[:2]
+            if np.hypot(*step) > 0.02:  # the team moves: look along its travel, slowly
+                heading = math.degrees(math.atan2(step[1], step[0]))
+                delta = (heading - self.azimuth + 180.0) % 360.0 - 180.0
+                self.azimuth += self.turn * delta
+        self.lookat = target
+        self.cam.lookat[:] = target
+        self.cam.azimuth = self.azimuth
+        return self.cam
+
+
+def title_bar(image: np.ndarray, text: str) -> np.ndarray:
+    """``image`` with ``text`` on a dark band along its top."""
+    from PIL import Image, ImageDraw, ImageFont
+
+    img = Image.fromarray(np.ascontiguousarray(image))
+    draw = ImageDraw.Draw(img)
+    draw.rectangle((0, 0, img.width, 16), fill=(25, 25, 25))
+    draw.text((4, 2), text, fill=(255, 255, 255), font=ImageFont.load_default(size=11))
+    return np.asarray(img)
+
+
+def walking_frames(layout: Layout, qpos: Sequence[np.ndarray], params: TeamWorldParams | None
+                   = None, title: str = "", dt: float = 0.1, size: tuple[int, int] = SIZE,
+                   wall_alpha: float = 0.55) -> list[np.ndarray]:
+    """MuJoCo's offscreen renderings ``(H, W, 3)`` uint8 of the team model of ``layout`` at
+    each of ``qpos`` (``dt`` s apart), titled ``title`` and the time. Raises where no GL
+    context can be made."""
+    from blct.physics import require_mujoco
+
+    mujoco = require_mujoco()
+    p = params or TeamWorldParams()
+    spec = team_spec(layout.walls, layout.start, p)
+    # for the eye only (the walking world's own model is not touched): a checkered floor,
+    # so the team's motion shows against it, and a brighter headlight
+    spec.add_texture(name="grid", type=mujoco.mjtTexture.mjTEXTURE_2D,
+                     builtin=mujoco.mjtBuiltin.mjBUILTIN_CHECKER, width=256, height=256,
+                     rgb1=[0.82, 0.82, 0.80], rgb2=[0.70, 0.70, 0.68])
+    spec.add_material(name="grid", texrepeat=[1, 1], texuniform=True,
+                      textures=["", "grid"])
+    spec.geom("floor").material = "grid"
+    spec.visual.headlight.diffuse = [0.7, 0.7, 0.7]
+    spec.visual.headlight.ambient = [0.35, 0.35, 0.35]
+    model = spec.compile()
+    walls = [model.geom(f"wall{i}").id for i in range(len(layout.walls))]
+    model.geom_rgba[walls, 3] = wall_alpha
+    data = mujoco.MjData(model)
+    payload = int(model.jnt_qposadr[model.body_jntadr[model.body("payload").id]])
+    width, height = size
+    renderer = mujoco.Renderer(model, height, width)
+    # shadows cost two thirds of a frame in software GL (the Go1 meshes: 0.4 M faces)
+    renderer.scene.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = 0
+    try:
+        cam = FollowCamera(mujoco, layout.start, layout.goal)
+        frames = []
+        for k, q in enumerate(qpos):
+            data.qpos[:] = q
+            mujoco.mj_kinematics(model, data)
+            renderer.update_scene(data, cam.follow(q[payload:payload + 3]))
+            image = renderer.render()
+            frames.append(title_bar(image, f"{title}   t = {k * dt:.1f} s".strip()))
+    finally:
+        renderer.close()
+    return frames
+
+
+def walking_gif(layout: Layout, qpos: Sequence[np.ndarray], states: np.ndarray,
+                path: str | Path, params: TeamWorldParams | None = None, title: str = "",
+                dt: float = 0.1, renderer: str = "auto",
+                size: tuple[int, int] = SIZE) -> dict[str, Any]:
+    """Write the episode as a GIF: MuJoCo's frames of ``qpos`` (``dt`` s apart), or with
+    ``renderer="topdown"`` — and with ``"auto"`` where no GL context can be made — the
+    top-down drawing of the measured poses ``states (T + 1, 5)`` (one per decision).
+    Returns ``{"path", "frames", "renderer", "reason", "seconds"}`` (``reason``: why MuJoCo
+    did not draw it, ``""`` where it did)."""
+    import time
+
+    from blct.config import SimParams
+    from blct.physics import gl_status
+    from blct.physics.render import topdown_frames
+    from blct.viz.render import write_gif
+
+    if renderer not in ("auto", "mujoco", "topdown"):
+        raise ValueError(f"renderer must be auto, mujoco or topdown, got {renderer!r}")
+    t0 = time.perf_counter()
+    frames: list[np.ndarray] | None = None
+    reason = "asked for the top-down drawing" if renderer == "topdown" else ""
+    if renderer != "topdown":
+        ok, why = gl_status()
+        if ok:
+            try:
+                frames = walking_frames(layout, qpos, params, title, dt, size)
+            except Exception as exc:  # a context that the probe made but this one did not
+                why = f"{type(exc).__name__}: {exc}"
+                ok = False
+        if not ok:
+            if renderer == "mujoco":
+                raise RuntimeError(f"MuJoCo cannot render here: {why}")
+            reason = f"no GL context ({why})"
+            log.warning("walking GIF %s drawn top-down: %s", path, reason)
+    used = "mujoco"
+    fps = 1.0 / dt
+    if frames is None:
+        used = "topdown"
+        frames = topdown_frames(layout, states, SimParams(), max(size),
+                                title=f"{title} (top-down)".strip())
+        fps = 1.0 / SimParams().dt
+    write_gif(frames, path, fps=fps)
+    return {"path": str(path), "frames": len(frames), "renderer": used, "reason": reason,
+            "seconds": time.perf_counter() - t0}
