@@ -158,6 +158,7 @@ def test_walking_comparison_writes_table_one(tmp_path):
     a resumed run walks nothing again."""
     import json
 
+    from blct.physics import gl_status
     from blct.physics.walking.table import run_walking_comparison
     from tests.controller_cases import IDEAL, make_checkpoint
 
@@ -176,12 +177,17 @@ def test_walking_comparison_writes_table_one(tmp_path):
         assert doc["world"] == "mujoco_walking" and row["index"] == 0
         assert row["outcome"] in outcomes and sum(row[o] for o in outcomes) == 1
         assert row["steps"] >= 1 and row["planning_time"] > 0
+        assert -0.05 < row["min_clearance"] < 1.0 and 0.0 <= row["near_wall_share"] <= 1.0
+        assert doc["summary"]["min_clearance_min_m"] == row["min_clearance"]
+        assert doc["gif"] == f"gifs/left-{m}.gif"
+        assert doc["gif_renderer"] == ("mujoco" if gl_status()[0] else "topdown")
         r = summary["results"][m]["left"]
         assert r["success"] + r["collision"] + r["fall_rate"] + r["timeout"] == 1.0
     astar = json.loads((out / "per_instance" / "left-astar.json").read_text())
     assert astar["per_instance"][0]["plan_success"] is True
     assert np.isnan(astar["summary"]["kinematic_agreement"])  # planners: no kinematic run
     assert astar["checkpoint"] is None and "fall" in (out / "table1.md").read_text()
+    assert "Clearance to the walls" in (out / "table1.md").read_text()
     again = run_walking_comparison(["left"], ["astar"], resume=True, gifs=False, **kw)
     first, resumed = summary["results"]["astar"]["left"], again["results"]["astar"]["left"]
     assert resumed["wall_time_s"] - first["wall_time_s"] < 1.0  # nothing walked again
