@@ -6,7 +6,9 @@ the team model's ``qpos`` every few control ticks; :func:`walking_frames` replay
 fresh ``MjData`` of the same model (positions only, ``mj_kinematics``: nothing is
 simulated again) and renders each offscreen with a camera that follows the payload from
 behind and above its direction of travel, walls made translucent so the legs stay in sight
-where the camera looks over a wall. Each frame carries a title bar (world, scenario,
+where the camera looks over a wall, the Go1 meshes thinned for drawing
+(:func:`decimate_meshes`) and no shadows: about 0.05 s a frame at 320 × 240 in Mesa's
+software EGL on these 2-core machines. Each frame carries a title bar (world, scenario,
 method, simulated time). :func:`walking_gif` writes the GIF, and where no GL context can
 be made (:func:`blct.physics.gl_status`) falls back to the project's top-down drawing of
 the measured poses (:func:`blct.physics.render.topdown_frames`), logging why and saying so
@@ -64,14 +66,53 @@ class FollowCamera:
         return self.cam
 
 
+def decimate_meshes(model: Any, cell: float = 0.006) -> int:
+    """Thin ``model``'s meshes in place for drawing (vertex clustering): vertices in one
+    ``cell``-sized grid cell are drawn as the cell's first vertex, faces that collapse are
+    dropped (each mesh keeps its vertices; ``mesh_facenum`` shrinks). The Go1's 0.41 M
+    faces become 27 k at 6 mm, alike to the eye at 320 × 240 and about eight times faster
+    to draw in software GL. Only for a rendering copy of a model: its collision meshes'
+    faces change too. Returns the faces kept."""
+    kept = 0
+    for i in range(model.nmesh):
+        va, vn = int(model.mesh_vertadr[i]), int(model.mesh_vertnum[i])
+        fa, fn = int(model.mesh_faceadr[i]), int(model.mesh_facenum[i])
+        key = np.floor(model.mesh_vert[va:va + vn] / cell).astype(np.int64)
+        _, first, inverse = np.unique(key, axis=0, return_index=True, return_inverse=True)
+        rep = first[inverse.ravel()]
+        faces = rep[model.mesh_face[fa:fa + fn]]
+        keep = ((faces[:, 0] != faces[:, 1]) & (faces[:, 1] != faces[:, 2])
+                & (faces[:, 0] != faces[:, 2]))
+        k = int(keep.sum())
+        for name in ("mesh_facenormal", "mesh_facetexcoord"):
+            arr = getattr(model, name, None)
+            if arr is not None and len(arr) == len(model.mesh_face):
+                arr[fa:fa + k] = arr[fa:fa + fn][keep]
+        model.mesh_face[fa:fa + k] = faces[keep]
+        model.mesh_facenum[i] = k
+        kept += k
+    return kept
+
+
+def _font() -> Any:
+    """DejaVu Sans 11 px where installed (Pillow's own font spaces words by 2 px), else
+    Pillow's."""
+    from PIL import ImageFont
+
+    try:
+        return ImageFont.truetype("DejaVuSans.ttf", 11)
+    except OSError:
+        return ImageFont.load_default(size=11)
+
+
 def title_bar(image: np.ndarray, text: str) -> np.ndarray:
     """``image`` with ``text`` on a dark band along its top."""
-    from PIL import Image, ImageDraw, ImageFont
+    from PIL import Image, ImageDraw
 
     img = Image.fromarray(np.ascontiguousarray(image))
     draw = ImageDraw.Draw(img)
     draw.rectangle((0, 0, img.width, 16), fill=(25, 25, 25))
-    draw.text((4, 2), text, fill=(255, 255, 255), font=ImageFont.load_default(size=11))
+    draw.text((4, 2), text, fill=(255, 255, 255), font=_font())
     return np.asarray(img)
 
 
@@ -97,13 +138,14 @@ def walking_frames(layout: Layout, qpos: Sequence[np.ndarray], params: TeamWorld
     spec.visual.headlight.diffuse = [0.7, 0.7, 0.7]
     spec.visual.headlight.ambient = [0.35, 0.35, 0.35]
     model = spec.compile()
+    decimate_meshes(model)
     walls = [model.geom(f"wall{i}").id for i in range(len(layout.walls))]
     model.geom_rgba[walls, 3] = wall_alpha
     data = mujoco.MjData(model)
     payload = int(model.jnt_qposadr[model.body_jntadr[model.body("payload").id]])
     width, height = size
     renderer = mujoco.Renderer(model, height, width)
-    # shadows cost two thirds of a frame in software GL (the Go1 meshes: 0.4 M faces)
+    # shadows cost two thirds of a frame in software GL
     renderer.scene.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = 0
     try:
         cam = FollowCamera(mujoco, layout.start, layout.goal)
