@@ -222,6 +222,10 @@ def test_mujoco_frames_are_not_blank_and_change(film):
     for a, b in zip(frames, frames[1:]):
         changed = np.abs(a[20:].astype(int) - b[20:].astype(int)).max(-1) > 30
         assert changed.mean() > 0.01  # the robots moved (and the camera with them)
+    (overview,) = walking_frames(lay, qpos[-1:], camera="map", grid=True)
+    assert overview[20:].std() > 10
+    with pytest.raises(ValueError, match="camera"):
+        walking_frames(lay, qpos[:1], camera="drone")
 
 
 @needs_gl
@@ -235,6 +239,9 @@ def test_walking_gif_is_rendered_by_mujoco(film, tmp_path):
     assert g["renderer"] == "mujoco" and g["reason"] == "" and g["frames"] == len(qpos)
     gif = iio.imread(tmp_path / "w.gif", index=None)
     assert gif.shape[:3] == (len(qpos), 240, 320)
+    g = walking_gif(lay, qpos, states, tmp_path / "x.gif", max_frames=5)
+    assert g["frames"] == 5  # 13 thinned to every third, and the last
+    assert iio.imread(tmp_path / "x.gif", index=None).shape[0] == 5
 
 
 def test_walking_gif_falls_back_to_the_top_down_drawing(film, tmp_path, monkeypatch, caplog):

@@ -32,8 +32,9 @@ log = logging.getLogger(__name__)
 
 #: Frame size (width, height) in pixels.
 SIZE = (320, 240)
-#: World name in the titles.
-WORLD_TITLE = "MuJoCo walking"
+#: At most this many frames a GIF: a longer film (a 30 s timeout has 301) is thinned
+#: evenly, its last frame kept, so a GIF stays a few hundred kB.
+MAX_FRAMES = 150
 
 
 class FollowCamera:
@@ -94,6 +95,22 @@ def decimate_meshes(model: Any, cell: float = 0.006) -> int:
     return kept
 
 
+def map_camera(mujoco: Any, layout: Layout, aspect: float, elevation: float = -65.0) -> Any:
+    """A fixed camera over the middle of ``layout``'s walls, ``elevation`` degrees down,
+    far enough back that the walls' extent fits the frame (45° vertical field of view)."""
+    walls = np.asarray(layout.walls, float)
+    r = np.abs(walls[:, 3:5]).max(1, keepdims=True)
+    lo, hi = (walls[:, :2] - r).min(0), (walls[:, :2] + r).max(0)
+    cam = mujoco.MjvCamera()
+    cam.type = mujoco.mjtCamera.mjCAMERA_FREE
+    cam.lookat[:] = (*(0.5 * (lo + hi)), 0.0)
+    half = 0.5 * max(float(hi[1] - lo[1]), float(hi[0] - lo[0]) / aspect)
+    cam.distance = 1.1 * half / math.tan(math.radians(22.5))
+    d = np.asarray(layout.goal, float)[:2] - np.asarray(layout.start, float)[:2]
+    cam.azimuth, cam.elevation = math.degrees(math.atan2(d[1], d[0])), elevation
+    return cam
+
+
 def _font() -> Any:
     """DejaVu Sans 11 px where installed (Pillow's own font spaces words by 2 px), else
     Pillow's."""
@@ -118,23 +135,30 @@ def title_bar(image: np.ndarray, text: str) -> np.ndarray:
 
 def walking_frames(layout: Layout, qpos: Sequence[np.ndarray], params: TeamWorldParams | None
                    = None, title: str = "", dt: float = 0.1, size: tuple[int, int] = SIZE,
-                   wall_alpha: float = 0.55) -> list[np.ndarray]:
+                   wall_alpha: float = 0.55, grid: bool = False,
+                   camera: str = "follow", times: Sequence[float] | None = None
+                   ) -> list[np.ndarray]:
     """MuJoCo's offscreen renderings ``(H, W, 3)`` uint8 of the team model of ``layout`` at
-    each of ``qpos`` (``dt`` s apart), titled ``title`` and the time. Raises where no GL
-    context can be made."""
+    each of ``qpos`` (``dt`` s apart, or at ``times``), titled ``title`` and the time;
+    ``grid``: a checkered floor (shows the motion best, but a GIF of it is ~1.7 times the
+    size); ``camera``: ``"follow"`` (:class:`FollowCamera`) or ``"map"`` (fixed,
+    oblique, the whole map: :func:`map_camera`). Raises where no GL context can be made."""
+    if camera not in ("follow", "map"):
+        raise ValueError(f"camera must be follow or map, got {camera!r}")
     from blct.physics import require_mujoco
 
     mujoco = require_mujoco()
     p = params or TeamWorldParams()
     spec = team_spec(layout.walls, layout.start, p)
-    # for the eye only (the walking world's own model is not touched): a checkered floor,
-    # so the team's motion shows against it, and a brighter headlight
-    spec.add_texture(name="grid", type=mujoco.mjtTexture.mjTEXTURE_2D,
-                     builtin=mujoco.mjtBuiltin.mjBUILTIN_CHECKER, width=256, height=256,
-                     rgb1=[0.82, 0.82, 0.80], rgb2=[0.70, 0.70, 0.68])
-    spec.add_material(name="grid", texrepeat=[1, 1], texuniform=True,
-                      textures=["", "grid"])
-    spec.geom("floor").material = "grid"
+    # for the eye only (the walking world's own model is not touched): a brighter
+    # headlight and, with grid, a checkered floor
+    if grid:
+        spec.add_texture(name="grid", type=mujoco.mjtTexture.mjTEXTURE_2D,
+                         builtin=mujoco.mjtBuiltin.mjBUILTIN_CHECKER, width=256,
+                         height=256, rgb1=[0.82, 0.82, 0.80], rgb2=[0.70, 0.70, 0.68])
+        spec.add_material(name="grid", texrepeat=[1, 1], texuniform=True,
+                          textures=["", "grid"])
+        spec.geom("floor").material = "grid"
     spec.visual.headlight.diffuse = [0.7, 0.7, 0.7]
     spec.visual.headlight.ambient = [0.35, 0.35, 0.35]
     model = spec.compile()
@@ -148,14 +172,17 @@ def walking_frames(layout: Layout, qpos: Sequence[np.ndarray], params: TeamWorld
     # shadows cost two thirds of a frame in software GL
     renderer.scene.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = 0
     try:
-        cam = FollowCamera(mujoco, layout.start, layout.goal)
+        follow = FollowCamera(mujoco, layout.start, layout.goal)
+        fixed = map_camera(mujoco, layout, width / height)
         frames = []
         for k, q in enumerate(qpos):
             data.qpos[:] = q
             mujoco.mj_kinematics(model, data)
-            renderer.update_scene(data, cam.follow(q[payload:payload + 3]))
+            cam = follow.follow(q[payload:payload + 3]) if camera == "follow" else fixed
+            renderer.update_scene(data, cam)
             image = renderer.render()
-            frames.append(title_bar(image, f"{title}   t = {k * dt:.1f} s".strip()))
+            t = k * dt if times is None else times[k]
+            frames.append(title_bar(image, f"{title}   t = {t:.1f} s".strip()))
     finally:
         renderer.close()
     return frames
@@ -164,12 +191,13 @@ def walking_frames(layout: Layout, qpos: Sequence[np.ndarray], params: TeamWorld
 def walking_gif(layout: Layout, qpos: Sequence[np.ndarray], states: np.ndarray,
                 path: str | Path, params: TeamWorldParams | None = None, title: str = "",
                 dt: float = 0.1, renderer: str = "auto",
-                size: tuple[int, int] = SIZE) -> dict[str, Any]:
+                size: tuple[int, int] = SIZE, max_frames: int = MAX_FRAMES) -> dict[str, Any]:
     """Write the episode as a GIF: MuJoCo's frames of ``qpos`` (``dt`` s apart), or with
     ``renderer="topdown"`` — and with ``"auto"`` where no GL context can be made — the
     top-down drawing of the measured poses ``states (T + 1, 5)`` (one per decision).
     Returns ``{"path", "frames", "renderer", "reason", "seconds"}`` (``reason``: why MuJoCo
-    did not draw it, ``""`` where it did)."""
+    did not draw it, ``""`` where it did). At most ``max_frames`` MuJoCo frames: a longer
+    film is thinned evenly, its last frame kept."""
     import time
 
     from blct.config import SimParams
@@ -182,11 +210,17 @@ def walking_gif(layout: Layout, qpos: Sequence[np.ndarray], states: np.ndarray,
     t0 = time.perf_counter()
     frames: list[np.ndarray] | None = None
     reason = "asked for the top-down drawing" if renderer == "topdown" else ""
+    qpos = list(qpos)
+    times = [k * dt for k in range(len(qpos))]
+    step = max(1, math.ceil(len(qpos) / max(int(max_frames), 2)))
+    if step > 1:
+        keep = list(range(0, len(qpos) - 1, step)) + [len(qpos) - 1]
+        qpos, times = [qpos[k] for k in keep], [times[k] for k in keep]
     if renderer != "topdown":
         ok, why = gl_status()
         if ok:
             try:
-                frames = walking_frames(layout, qpos, params, title, dt, size)
+                frames = walking_frames(layout, qpos, params, title, dt, size, times=times)
             except Exception as exc:  # a context that the probe made but this one did not
                 why = f"{type(exc).__name__}: {exc}"
                 ok = False
@@ -196,7 +230,7 @@ def walking_gif(layout: Layout, qpos: Sequence[np.ndarray], states: np.ndarray,
             reason = f"no GL context ({why})"
             log.warning("walking GIF %s drawn top-down: %s", path, reason)
     used = "mujoco"
-    fps = 1.0 / dt
+    fps = 1.0 / (dt * step)
     if frames is None:
         used = "topdown"
         frames = topdown_frames(layout, states, SimParams(), max(size),
