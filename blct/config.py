@@ -175,8 +175,8 @@ class LowerParams:
         if self.rate_rows and self.walls_per_body < RATE_ROWS_WALLS:
             raise ValueError(
                 f"LowerParams.rate_rows needs walls_per_body ≥ {RATE_ROWS_WALLS} (got "
-                f"{self.walls_per_body}): its braking barrier rate is small, so a wall far "
-                "ahead must have a row before the team is too fast to stop for it "
+                f"{self.walls_per_body}): a rate-limited team needs ~1 m to stop, so a wall "
+                "far ahead must have a row before the team is too fast to stop for it "
                 "(docs/design.md §7); set sim.lower.walls_per_body="
                 f"{RATE_ROWS_WALLS}")
 
