@@ -55,7 +55,11 @@ def test_context_is_built_from_the_raw_observation_at_reset_and_after_autoreset(
         expected = 20.0 if t == 3 else 2 * (10.0 + t)
         torch.testing.assert_close(ctx, torch.full((2, 1), expected, dtype=torch.float64))
         torch.testing.assert_close(obs[:, 1], torch.full((2,), expected / 2))
-    assert bool(term.all()) and len(seen) == 4
+    # and, where an episode ended, the context at its true last observation, from the hook
+    # called once more on that observation (off-policy learners bootstrap with it)
+    torch.testing.assert_close(info["final_context"], torch.full((2, 1), 26.0, dtype=torch.float64))
+    assert bool(term.all()) and len(seen) == 5
+    np.testing.assert_array_equal(seen[-1][:, 1], [13.0, 13.0])
 
 
 def test_default_context_is_none_and_clipping_is_reported():
