@@ -2,9 +2,12 @@
 
 Every method solves the same random instances (``tests.qp_cases.random_qp``: feasible,
 Q ≻ 0, some rows binding at the optimum) and back-propagates a random linear loss
-``Σ w·z`` to all of (Q, q, G, h); one thread, float64. Peers:
+``Σ w·z`` to all of (Q, q, G, h); one thread, float64. The methods are timed in
+interleaved rounds (``bench/_interleave.py``: native, peers…, then reversed, …), wall and
+CPU time per round; each ratio is of the medians over the rounds both methods ran in, and
+the table states the machine's load. Peers:
 
-- ``native``: ``QPLayer("native", "implicit")`` (median of ``--repeats``): on CPU the
+- ``native``: ``QPLayer("native", "implicit")`` (in all ``--repeats`` rounds): on CPU the
   compiled dual active-set method and the compiled KKT adjoint;
 - ``native-ipm``: the same layer forced onto its interior point
   (``method="interior_point"``), for reference;
@@ -33,7 +36,6 @@ for _var in ("RAYON_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
 import argparse  # noqa: E402
 import importlib.util  # noqa: E402
 import platform  # noqa: E402
-import statistics  # noqa: E402
 import sys  # noqa: E402
 import time  # noqa: E402
 import warnings  # noqa: E402
@@ -49,6 +51,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from bilevel import FAILED, QP, QPLayer  # noqa: E402
 from tests.qp_cases import random_qp  # noqa: E402
 
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _interleave import Load, Stat, interleave, per_unit, ratio_of_medians, stat  # noqa: E402
+
 PEERS = ("native", "native-ipm", "cvxpylayers", "cvxpylayers+MOREAU", "moreau")
 # diffcp runs a thread pool per batch unless told otherwise; one job = one thread.
 DIFFCP_ONE_THREAD = {"n_jobs_forward": 1, "n_jobs_backward": 1}
@@ -58,10 +63,14 @@ DIFFCP_ONE_THREAD = {"n_jobs_forward": 1, "n_jobs_backward": 1}
 class Row:
     N: int
     method: str
-    us_per_instance: float | None
+    us_per_instance: float | None  # median wall µs per instance over the rounds
     max_dz: float | None = None  # max |z − z_native| over the instances timed
     failed: int = 0
     note: str = ""
+    wall: Stat | None = None  # µs per instance, over the rounds
+    cpu: Stat | None = None
+    ratio_wall: float | None = None  # ratio of medians method / native, shared rounds
+    ratio_cpu: float | None = None
 
 
 def make_parser() -> argparse.ArgumentParser:
@@ -73,8 +82,14 @@ def make_parser() -> argparse.ArgumentParser:
                    help="also time cvxpylayers (diffcp) at N=4096 (on a subset)")
     p.add_argument("--subset", type=int, default=1024,
                    help="with --full: largest batch timed in full for cvxpylayers (diffcp)")
-    p.add_argument("--repeats", type=int, default=5, help="repeats for native (median)")
-    p.add_argument("--peer-repeats", type=int, default=3, help="repeats for peers (median)")
+    p.add_argument("--repeats", "--rounds", dest="repeats", type=int, default=5,
+                   help="interleaved rounds (each times every method once, the order "
+                        "alternating A B …, … B A); native runs in all of them")
+    p.add_argument("--peer-repeats", type=int, default=3,
+                   help="rounds a peer other than native runs in (the first ones, ≤ "
+                        "--repeats); its ratio to native is taken over those rounds")
+    p.add_argument("--min-round-time", type=float, default=0.2,
+                   help="seconds a method runs per round (repeated calls; one at least)")
     p.add_argument("--peers", nargs="+", default=list(PEERS), choices=PEERS,
                    help="methods to time")
     p.add_argument("--active-fraction", type=float, default=0.1,
@@ -130,15 +145,18 @@ def moreau_step(n: int, m: int) -> Callable[[QP, Tensor], tuple[Tensor, int]]:
     return step
 
 
-def time_step(step, qp: QP, w: Tensor, repeats: int) -> tuple[float, Tensor, int]:
-    """Median wall time of ``step`` over ``repeats`` runs after one warm-up run."""
-    z, failed = step(qp, w)  # warm-up: compiles / caches the layer for this shape
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        z, failed = step(qp, w)
-        times.append(time.perf_counter() - t0)
-    return statistics.median(times), z, failed
+def _cell(step, qp: QP, w: Tensor, k: int, min_time: float) -> Callable[[], int]:
+    """One round of a method: ``step`` called until ``min_time`` s have passed (at least
+    once); returns the instances solved (the units of the round)."""
+
+    def cell() -> int:
+        t0, calls = time.perf_counter(), 0
+        while calls == 0 or time.perf_counter() - t0 < min_time:
+            step(qp, w)
+            calls += 1
+        return calls * k
+
+    return cell
 
 
 def subset(qp: QP, k: int) -> QP:
@@ -176,48 +194,62 @@ def run(args: argparse.Namespace) -> list[Row]:
         qp = random_qp(N, n, m, seed=args.seed, active_fraction=args.active_fraction)
         w = torch.randn(N, n, generator=torch.Generator().manual_seed(args.seed + 1),
                         dtype=torch.float64)
-        t_nat, z_nat, f_nat = time_step(steps["native"], qp, w, args.repeats)
-        rows.append(Row(N, "native", 1e6 * t_nat / N, 0.0, f_nat,
-                        f"median of {args.repeats}"))
-        for name in peers:
-            if name == "native":
-                continue
-            k, note = N, f"median of {args.peer_repeats}"
+        cells: dict[str, Callable[[], int]] = {}
+        done: dict[str, tuple[Tensor, int, int, str]] = {}  # z, failed, k, note
+        for name in ["native", *[p for p in peers if p != "native"]]:
+            k, note = N, ""
             if name == "cvxpylayers" and N > args.subset:
                 if not args.full:
                     rows.append(Row(N, name, None, note="skipped (use --full)"))
                     continue
                 k = args.subset
                 note = f"timed on {k} of {N} instances, per-instance time extrapolated"
-            try:
-                t, z, failed = time_step(steps[name], subset(qp, k), w[:k], args.peer_repeats)
+            part, wk = subset(qp, k), w[:k]
+            try:  # warm-up: compiles / caches the layer for this shape
+                z, failed = steps[name](part, wk)
             except Exception as err:  # noqa: BLE001 - report and go on with the others
                 rows.append(Row(N, name, None, note=f"error: {type(err).__name__}: {err}"))
                 continue
-            dz = float((z - z_nat[:k]).abs().max())
-            rows.append(Row(N, name, 1e6 * t / k, dz, failed, note))
+            done[name] = (z, failed, k, note)
+            cells[name] = _cell(steps[name], part, wk, k, args.min_round_time)
+        rounds_of = {nm: min(args.peer_repeats, args.repeats) for nm in cells if nm != "native"}
+        samples = interleave(cells, args.repeats, rounds_of)
+        z_nat = done["native"][0]
+        for name, smp in samples.items():
+            z, failed, k, note = done[name]
+            wall = stat([1e6 * x for x in per_unit(smp, "wall")])
+            cpu = stat([1e6 * x for x in per_unit(smp, "cpu")])
+            note = "; ".join(x for x in (f"{len(smp)} rounds", note) if x)
+            dz = 0.0 if name == "native" else float((z - z_nat[:k]).abs().max())
+            rows.append(Row(N, name, wall.median, dz, failed, note, wall, cpu,
+                            ratio_of_medians(smp, samples["native"], "wall"),
+                            ratio_of_medians(smp, samples["native"], "cpu")))
     return rows
 
 
-def table(rows: list[Row], args: argparse.Namespace) -> str:
+def table(rows: list[Row], args: argparse.Namespace, load: Load | None = None) -> str:
     n, m = (4, 12) if args.small else (5, 24)
-    native = {r.N: r.us_per_instance for r in rows if r.method == "native"}
     lines = [
         f"QP solve + backward, n={n}, m={m}, float64, torch {torch.__version__}, "
         f"{torch.get_num_threads()} thread(s), {platform.machine()} "
         f"({os.cpu_count()} cores visible), active_fraction={args.active_fraction}",
         "",
-        "| N | method | µs / instance | × native | max abs Δz vs native | failed | note |",
-        "|---:|---|---:|---:|---:|---:|---|",
+        "Interleaved rounds (each round times every method once, the order alternating); "
+        "µs per instance, median [min–max] over the rounds; × native = ratio of the medians "
+        "over the rounds both ran in (wall, and CPU time of the process)."
+        + (f" Machine: {load}." if load is not None else ""),
+        "",
+        "| N | method | wall µs / instance | CPU µs / instance | × native (wall) | "
+        "× native (CPU) | max abs Δz vs native | failed | note |",
+        "|---:|---|---:|---:|---:|---:|---:|---:|---|",
     ]
     for r in rows:
-        if r.us_per_instance is None:
-            lines.append(f"| {r.N or '—'} | {r.method} | — | — | — | — | {r.note} |")
+        if r.wall is None or r.cpu is None:
+            lines.append(f"| {r.N or '—'} | {r.method} | — | — | — | — | — | — | {r.note} |")
             continue
-        ratio = r.us_per_instance / native[r.N]
         dz = "—" if r.method == "native" else f"{r.max_dz:.1e}"
-        lines.append(f"| {r.N} | {r.method} | {r.us_per_instance:,.1f} | {ratio:.2f} | "
-                     f"{dz} | {r.failed} | {r.note} |")
+        lines.append(f"| {r.N} | {r.method} | {r.wall.fmt()} | {r.cpu.fmt()} | "
+                     f"{r.ratio_wall:.2f} | {r.ratio_cpu:.2f} | {dz} | {r.failed} | {r.note} |")
     return "\n".join(lines)
 
 
@@ -225,8 +257,9 @@ def main(argv: list[str] | None = None) -> None:
     args = make_parser().parse_args(argv)
     warnings.filterwarnings("ignore", category=DeprecationWarning)
     warnings.filterwarnings("ignore", category=UserWarning)
+    load = Load()
     rows = run(args)
-    print(table(rows, args))
+    print(table(rows, args, load.stop()))
 
 
 if __name__ == "__main__":
