@@ -4,7 +4,15 @@ beside VMAS ``joint_passage`` stepped with random actions in the same run.
     .venv/bin/python bench/env.py                # N ∈ {1, 64, 1024, 4096}, 1 and 2 threads
     .venv/bin/python bench/env.py --sizes 1 64 1024 --threads 1
     .venv/bin/python bench/env.py --profile 1024 # where a step with the QP goes
-    .venv/bin/python bench/env.py --sizes 1024 --threads 1 --locomotion go1  # with a preset
+    .venv/bin/python bench/env.py --sizes 1024 --threads 1 --locomotion go1  # one world only
+
+Every cell of one (threads, N) — the bare and the safe simulator in each world of
+``--locomotion`` (default the ideal and the ``go1`` world, the locomotion model on), and
+VMAS — runs in ``--rounds`` interleaved rounds (``bench/_interleave.py``: every cell once
+per round, the order alternating), a window of ``--min-time / --rounds`` s each; steps/s
+median [min–max] over the rounds in wall and in CPU time, and the ratios (each world to
+the first, each to VMAS) are ratios of medians over the same rounds; the table states the
+machine's load.
 
 Columns (environment steps per second = N · steps / wall time):
 
@@ -20,8 +28,8 @@ Columns (environment steps per second = N · steps / wall time):
 solve) follow it and split batches of ≥ 128 environments per thread over numba threads,
 and VMAS uses it for torch's intra-op parallelism.
 
-Timings are wall-clock on whatever machine runs this; other processes on the same cores
-change them, especially with 2 threads (threads then wait for each other).
+Other processes on the same cores change wall times, especially with 2 threads (threads
+then wait for each other); CPU time is the steadier figure on a loaded machine.
 """
 
 from __future__ import annotations
@@ -47,6 +55,9 @@ from blct.lower.qp import DQCTLowerLevel  # noqa: E402
 from blct.model.locomotion import PRESETS, preset  # noqa: E402
 from blct.sim.simulator import DQCTSim  # noqa: E402
 
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _interleave import Load, interleave, rate, ratio_of_medians, stat  # noqa: E402
+
 
 def make_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
@@ -54,35 +65,20 @@ def make_parser() -> argparse.ArgumentParser:
     p.add_argument("--threads", type=int, nargs="+", default=[1, 2])
     p.add_argument("--scenario", default="left")
     p.add_argument("--pool-size", type=int, default=16)
-    p.add_argument("--min-time", type=float, default=1.5, help="seconds timed per cell")
-    p.add_argument("--min-steps", type=int, default=2,
-                   help="steps per timed window (3 windows per cell; the fastest counts)")
+    p.add_argument("--min-time", type=float, default=1.5,
+                   help="seconds timed per cell, split over the rounds")
+    p.add_argument("--rounds", type=int, default=5,
+                   help="interleaved rounds: each times every cell once, the order "
+                        "alternating (A B …, … B A)")
+    p.add_argument("--min-steps", type=int, default=2, help="steps per cell per round, at least")
     p.add_argument("--device", default="cpu")
     p.add_argument("--no-vmas", action="store_true", help="skip the VMAS column")
-    p.add_argument("--locomotion", default="ideal", choices=sorted(PRESETS),
-                   help="the simulator's locomotion preset (blct.model.locomotion)")
+    p.add_argument("--locomotion", nargs="+", default=["ideal", "go1"], choices=sorted(PRESETS),
+                   help="the simulator's locomotion presets (blct.model.locomotion), each a "
+                        "world of the table; ratios are to the first")
     p.add_argument("--profile", type=int, default=None, metavar="N",
                    help="profile the step with the lower level at N envs instead")
     return p
-
-
-def _time(step: Callable[[], None], min_time: float, min_steps: int, sync: Callable,
-          repeats: int = 3) -> float:
-    """Seconds per call of ``step``: the fastest of ``repeats`` timed windows (each at
-    least ``min_time / repeats`` s and ``min_steps`` calls), after two warm-up calls. The
-    minimum is the least disturbed by other processes on the same cores."""
-    for _ in range(2):
-        step()
-    sync()
-    best = float("inf")
-    for _ in range(repeats):
-        n, t0 = 0, time.perf_counter()
-        while n < min_steps or time.perf_counter() - t0 < min_time / repeats:
-            step()
-            n += 1
-        sync()
-        best = min(best, (time.perf_counter() - t0) / n)
-    return best
 
 
 class DQCTBench:
@@ -131,48 +127,88 @@ def vmas_available() -> str | None:
     return None
 
 
+def _window(step: Callable[[], None], n: int, seconds: float, min_steps: int,
+            sync: Callable) -> Callable[[], int]:
+    """One round of a cell: ``step`` for ``seconds`` (and ``min_steps`` calls at least);
+    returns the environment steps done (N · calls)."""
+
+    def cell() -> int:
+        calls, t0 = 0, time.perf_counter()
+        while calls < min_steps or time.perf_counter() - t0 < seconds:
+            step()
+            calls += 1
+        sync()
+        return n * calls
+
+    return cell
+
+
 def run_table(args: argparse.Namespace) -> str:
+    load = Load()
     pool = scenarios.stack(scenarios.training_pool(args.scenario, args.pool_size))
     sync = torch.cuda.synchronize if args.device.startswith("cuda") else (lambda: None)
     vmas_error = None if not args.no_vmas else "skipped (--no-vmas)"
     if vmas_error is None:
         vmas_error = vmas_available()
+    worlds = list(dict.fromkeys(args.locomotion))
+    base = worlds[0]
+    window = args.min_time / args.rounds
     rows = []
     for threads in args.threads:
         torch.set_num_threads(threads)
         for n in args.sizes:
-            cells = {}
-            for name, qp in (("sim", False), ("sim + QP", True)):
-                bench = DQCTBench(pool, n, args.device, qp, args.locomotion)
-                sec = _time(bench.step, args.min_time, args.min_steps, sync)
-                cells[name] = n / sec
-                if qp:
-                    st = bench.statuses
-                    cells["status"] = f"{int(st[0])}/{int(st[1])}/{int(st[2])}"
+            benches: dict[str, DQCTBench | VMASBench] = {}
+            for world in worlds:
+                benches[f"sim {world}"] = DQCTBench(pool, n, args.device, False, world)
+                benches[f"sim + QP {world}"] = DQCTBench(pool, n, args.device, True, world)
             if vmas_error is None:
-                vb = VMASBench(n, args.device)
-                cells["VMAS"] = n / _time(vb.step, args.min_time, args.min_steps, sync)
-            rows.append((threads, n, cells))
+                benches["VMAS"] = VMASBench(n, args.device)
+            for b in benches.values():  # warm-up: compiles, caches
+                for _ in range(2):
+                    b.step()
+            sync()
+            cells = {k: _window(b.step, n, window, args.min_steps, sync)
+                     for k, b in benches.items()}
+            samples = interleave(cells, args.rounds)
+            statuses = {w: benches[f"sim + QP {w}"].statuses for w in worlds}
+            rows.append((threads, n, samples, statuses))
             print(f"threads={threads} N={n}: " + ", ".join(
-                f"{k}={v:,.0f}" if isinstance(v, float) else f"{k}={v}"
-                for k, v in cells.items()), file=sys.stderr, flush=True)
-    head = "| threads | N | sim (steps/s) | sim + QP (steps/s) | QP share | VMAS joint_passage " \
-           "(steps/s) |\n|---:|---:|---:|---:|---:|---:|"
+                f"{k}={stat(rate(v)).median:,.0f}" for k, v in samples.items()),
+                file=sys.stderr, flush=True)
+    load.stop()
+    head = ("| threads | N | world | sim (steps/s) | sim + QP (steps/s) | sim + QP, CPU "
+            "(steps/CPU-s) | QP share | sim + QP × " + base + " (wall / CPU) | sim + QP × "
+            "VMAS (wall / CPU) |\n|---:|---:|---|---:|---:|---:|---:|---:|---:|")
     lines = [head]
-    for threads, n, c in rows:
-        share = 1.0 - c["sim + QP"] / c["sim"]  # 1 − t_sim / t_sim+QP
-        vm = f"{c['VMAS']:,.0f}" if "VMAS" in c else "—"
-        lines.append(f"| {threads} | {n} | {c['sim']:,.0f} | {c['sim + QP']:,.0f} | "
-                     f"{share:.0%} | {vm} |")
-    device = args.device
-    notes = [f"\nDevice {device}, torch {torch.__version__}, scenario {args.scenario!r}, "
-             f"pool of {args.pool_size}, locomotion {args.locomotion!r}; ≥{args.min_time} s "
-             "per cell, fastest of 3 windows."]
+    for threads, n, smp, _ in rows:
+        for world in worlds:
+            sim, qp = smp[f"sim {world}"], smp[f"sim + QP {world}"]
+            share = 1.0 - stat(rate(qp)).median / stat(rate(sim)).median
+            ref = smp[f"sim + QP {base}"]
+            vs_base = "—" if world == base else (
+                f"**{ratio_of_medians(qp, ref, 'wall', rate):.2f}** / "
+                f"{ratio_of_medians(qp, ref, 'cpu', rate):.2f}")
+            vs_vmas = "—" if "VMAS" not in smp else (
+                f"{ratio_of_medians(qp, smp['VMAS'], 'wall', rate):.1f}× / "
+                f"{ratio_of_medians(qp, smp['VMAS'], 'cpu', rate):.1f}×")
+            lines.append(f"| {threads} | {n} | {world} | {stat(rate(sim)).fmt(',.0f')} | "
+                         f"{stat(rate(qp)).fmt(',.0f')} | {stat(rate(qp, 'cpu')).fmt(',.0f')} "
+                         f"| {share:.0%} | {vs_base} | {vs_vmas} |")
+        if "VMAS" in smp:
+            lines.append(f"| {threads} | {n} | VMAS joint_passage | "
+                         f"{stat(rate(smp['VMAS'])).fmt(',.0f')} | — | "
+                         f"{stat(rate(smp['VMAS'], 'cpu')).fmt(',.0f')} | — | — | — |")
+    notes = [f"\nDevice {args.device}, torch {torch.__version__}, scenario {args.scenario!r}, "
+             f"pool of {args.pool_size}; {args.rounds} interleaved rounds (every cell once per "
+             f"round, the order alternating), {window:.2f} s per cell per round; steps/s median "
+             "[min–max] over the rounds; ratios of medians over the same rounds. CPU = the "
+             f"process's CPU time (all threads). Machine: {load}."]
     if vmas_error is not None:
         notes.append(f"VMAS column skipped: {vmas_error}")
     notes.append("QP share: fraction of a 'sim + QP' step spent outside the bare sim step "
-                 "(1 − t_sim / t_sim+QP). QP statuses (solved/relaxed/failed) over the timed "
-                 "steps: " + "; ".join(f"N={n}, {t} thr: {c['status']}" for t, n, c in rows))
+                 "(1 − t_sim / t_sim+QP). QP statuses (solved/relaxed/failed) over all steps: "
+                 + "; ".join(f"N={n}, {t} thr, {w}: {int(st[0])}/{int(st[1])}/{int(st[2])}"
+                             for t, n, _, sts in rows for w, st in sts.items()))
     return "\n".join(lines + notes)
 
 
@@ -180,7 +216,7 @@ def run_profile(args: argparse.Namespace) -> str:
     n = args.profile
     torch.set_num_threads(args.threads[0])
     pool = scenarios.stack(scenarios.training_pool(args.scenario, args.pool_size))
-    bench = DQCTBench(pool, n, args.device, True, args.locomotion)
+    bench = DQCTBench(pool, n, args.device, True, args.locomotion[0])
     for _ in range(3):
         bench.step()
     out = io.StringIO()
