@@ -63,15 +63,19 @@ from blct.run_config import RunConfig  # noqa: E402
 from blct.sim.simulator import DQCTSim  # noqa: E402
 from tests.controller_cases import GO1_ROBUST, IDEAL, make_checkpoint, training_path  # noqa: E402
 
+sys.path.insert(0, str(ROOT / "bench"))
+from _interleave import Load, order  # noqa: E402
+
 PATHS = ("training-time (torch)", "controller numpy", "controller onnx", "controller torch")
 COLD_BYTES = 8 << 20  # written between two decisions of a "cold caches" row: 8 MiB
 
 
-def world_label(cfg: dict) -> str:
-    p = sim_params(cfg)
+def world_label(cfg: RunConfig | dict) -> str:
+    p = cfg.sim if isinstance(cfg, RunConfig) else sim_params(cfg)
+    name = cfg.scenario.name if isinstance(cfg, RunConfig) else cfg["scenario"]["name"]
     world = "go1" if p.locomotion.active else "ideal"
     robust = p.lower.predict_lag or p.lower.tube > 0
-    return f"{cfg['scenario']['name']}, {world}" + (", robust lower level" if robust else "")
+    return f"{name}, {world}" + (", robust lower level" if robust else "")
 
 
 def deciders(ckpt: Path, layout, params, ppo):
@@ -127,23 +131,22 @@ def bench_checkpoint(ckpt: Path, instances: int, steps: int, repeats: int,
     wall = {label[v]: [] for v in variants}
     cpu = {label[v]: [] for v in variants}
     scratch = np.ones(COLD_BYTES // 8)
-    for _ in range(repeats):
-        for v in variants:
-            n, evict = v
-            w, c = [], []
-            for k, rows in enumerate(by_map):
-                decide = per_map[k][n]
-                for i in rows:
-                    args = (r["state"][i], r["velocity"][i], r["last_cmd"][i])
-                    if evict:  # other work between two decisions: caches hold none of ours
-                        scratch += 1.0
-                    t0, c0 = time.perf_counter_ns(), time.thread_time_ns()
-                    decide(*args)
-                    c1, t1 = time.thread_time_ns(), time.perf_counter_ns()
-                    w.append(t1 - t0)
-                    c.append(c1 - c0)
-            wall[label[v]].append(np.array(w) / 1e3)
-            cpu[label[v]].append(np.array(c) / 1e3)
+    for _, v in order(variants, repeats):  # A B …, … B A: load hits every path alike
+        n, evict = v
+        w, c = [], []
+        for k, rows in enumerate(by_map):
+            decide = per_map[k][n]
+            for i in rows:
+                args = (r["state"][i], r["velocity"][i], r["last_cmd"][i])
+                if evict:  # other work between two decisions: caches hold none of ours
+                    scratch += 1.0
+                t0, c0 = time.perf_counter_ns(), time.thread_time_ns()
+                decide(*args)
+                c1, t1 = time.thread_time_ns(), time.perf_counter_ns()
+                w.append(t1 - t0)
+                c.append(c1 - c0)
+        wall[label[v]].append(np.array(w) / 1e3)
+        cpu[label[v]].append(np.array(c) / 1e3)
 
     if paced_hz > 0:  # decisions on a clock, the process asleep in between (onboard)
         picks = np.linspace(0, len(r["state"]) - 1, paced_n).astype(int)
@@ -170,10 +173,24 @@ def bench_checkpoint(ckpt: Path, instances: int, steps: int, repeats: int,
         return {k: statistics.median(p[k] for p in per) for k in per[0]} | {
             "p50_runs": [round(p["p50"], 2) for p in per]}
 
+    def p50(x):
+        return float(np.percentile(x, 50))
+
+    ratio = {}  # per row: ratio of the medians of the repeats' p50 to the training path's
+    for suffix in ("", " (cold caches)", f" (paced {paced_hz:g} Hz)"):
+        ref = PATHS[0] + suffix
+        for n in names:
+            if ref in wall and n + suffix in wall and len(wall[ref]) == len(wall[n + suffix]):
+                ratio[n + suffix] = {
+                    t: statistics.median(map(p50, runs[n + suffix]))
+                    / statistics.median(map(p50, runs[ref]))
+                    for t, runs in (("wall", wall), ("cpu", cpu))}
+
     return {"checkpoint": str(ckpt), "world": world_label(cfg), "decisions": int(len(r["state"])),
-            "hidden": list(cfg["train"]["hidden"]), "stopped": int(stopped),
+            "hidden": list(cfg.train.hidden), "stopped": int(stopped),
             "max_abs_diff_vs_training": agree,
-            "paths": {n: {"wall_us": stats(wall[n]), "cpu_us": stats(cpu[n])} for n in wall}}
+            "paths": {n: {"wall_us": stats(wall[n]), "cpu_us": stats(cpu[n]),
+                          "p50_vs_training": ratio.get(n, {})} for n in wall}}
 
 
 def _best(folder: Path) -> Path:
@@ -186,22 +203,28 @@ def _best(folder: Path) -> Path:
 def markdown(results: list[dict], meta: dict) -> str:
     lines = ["# One decision for one team at batch one (µs)", "",
              f"{meta['cpu']}, Python {meta['python']}, torch {meta['torch']}, one thread; "
-             f"{meta['repeats']} repeats, median over repeats of each percentile. Wall time "
-             "and the thread's CPU time per decision. Regenerate: `" + meta["command"] + "`.",
-             ""]
+             f"{meta['repeats']} repeats, the paths interleaved (A B …, … B A), median over "
+             "repeats of each percentile. Wall time and the thread's CPU time per decision; "
+             "× training = ratio of the medians of the repeats' p50 to the training-time "
+             "path's (same repeats; the paced rows: one run each, see bench/deploy_paced.py). "
+             f"Machine: {meta.get('load', '?')}. Regenerate: `" + meta["command"] + "`.", ""]
     for res in results:
         lines += [f"## {res['world']} — actor {res['hidden']}, {res['decisions']} states "
                   f"(test-set rollout)", "",
                   f"checkpoint `{res['checkpoint']}`; lean path stopped (not certified) at "
                   f"{res['stopped']} of {res['decisions']} states.", "",
                   "| path | wall p50 | wall p99 | wall max | CPU p50 | CPU p99 | CPU max | "
-                  "max \\|Δ command\\| vs training path |", "|---|---|---|---|---|---|---|---|"]
+                  "× training p50 (wall / CPU) | max \\|Δ command\\| vs training path |",
+                  "|---|---|---|---|---|---|---|---|---|"]
         for n, p in res["paths"].items():
             w, c = p["wall_us"], p["cpu_us"]
             base = n[:n.rindex(" (")] if n.endswith((" (cold caches)", " Hz)")) else n
             diff = res["max_abs_diff_vs_training"][base]
+            rt = p.get("p50_vs_training", {})
+            ratio = "—" if rt.get("wall") is None else f"{rt['wall']:.2f} / {rt['cpu']:.2f}"
             lines.append(f"| {n} | {w['p50']:.1f} | {w['p99']:.1f} | {w['max']:.0f} | "
-                         f"{c['p50']:.1f} | {c['p99']:.1f} | {c['max']:.0f} | {diff:.1e} |")
+                         f"{c['p50']:.1f} | {c['p99']:.1f} | {c['max']:.0f} | {ratio} | "
+                         f"{diff:.1e} |")
         lines.append("")
     return "\n".join(lines)
 
@@ -231,6 +254,7 @@ def main() -> None:
                  make_checkpoint(Path(tmp.name) / "go1r.pt", GO1_ROBUST, seed=1,
                                  hidden=(128, 128))]
     results = []
+    load = Load()
     for c in ckpts:
         res = bench_checkpoint(c, args.instances, args.steps, args.repeats, not args.no_cold,
                                args.paced, args.paced_decisions)
@@ -242,7 +266,8 @@ def main() -> None:
                   f"p99 {p['wall_us']['p99']:7.1f} max {p['wall_us']['max']:8.0f} | cpu p50 "
                   f"{p['cpu_us']['p50']:7.1f} p99 {p['cpu_us']['p99']:7.1f} µs")
     meta = {"cpu": _cpu(), "python": platform.python_version(), "torch": torch.__version__,
-            "repeats": args.repeats, "cold_bytes": COLD_BYTES,
+            "repeats": args.repeats, "cold_bytes": COLD_BYTES, "load": str(load.stop()),
+            "load_avg": load.as_dict(),
             "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
             "command": "python bench/deploy.py " + " ".join(sys.argv[1:])}
     args.out.mkdir(parents=True, exist_ok=True)
