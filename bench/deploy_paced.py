@@ -65,6 +65,9 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--blocks", nargs="+", default=list(BLOCKS), choices=BLOCKS)
     p.add_argument("--instances", type=int, default=4, help="test instances of the rollout")
     p.add_argument("--steps", type=int, default=40, help="steps of the rollout")
+    p.add_argument("--split", action="store_true",
+                   help="numpy backend: also time the compiled kernel (decide_batch) inside "
+                        "each decision, the rest being the Python around it")
     p.add_argument("--json", type=Path, default=None, help="also write the figures here")
     return p
 
@@ -78,10 +81,30 @@ def _spin_until(t: float) -> None:
         pass
 
 
+KERNEL_NS: list[int] = []  # with --split: wall ns of each decide_batch call
+
+
+def split_kernel() -> None:
+    """Time the compiled kernel inside each decision (the controller looks the name up in
+    its module at every call)."""
+    from blct.controller import controller as module
+
+    inner = module.decide_batch
+
+    def timed_kernel(*a):
+        t0 = time.perf_counter_ns()
+        out = inner(*a)
+        KERNEL_NS.append(time.perf_counter_ns() - t0)
+        return out
+
+    module.decide_batch = timed_kernel
+
+
 def run_block(kind: str, ctls: list[Controller], states: list[tuple[int, tuple]],
               hz: float, lead: float) -> tuple[np.ndarray, np.ndarray]:
     """Wall and CPU µs of each decision of one block."""
     w, c = np.empty(len(states)), np.empty(len(states))
+    KERNEL_NS.clear()
     period, tick = 1.0 / hz, time.perf_counter()
     for j, (k, args) in enumerate(states):
         ctl = ctls[k]
@@ -119,12 +142,19 @@ def main(argv: list[str] | None = None) -> dict:
     picks = np.linspace(0, len(r["state"]) - 1, args.decisions).astype(int)
     states = [(int(r["index"][i]), (r["state"][i], r["velocity"][i], r["last_cmd"][i]))
               for i in picks]
+    if args.split and args.backend == "numpy":
+        split_kernel()
     run_block("hot", ctls, states, args.hz, args.lead / 1e3)  # warm-up (compiled code)
     load = Load()
     res: dict[str, dict[str, list[float]]] = {
-        b: {"wall_p50": [], "wall_p99": [], "cpu_p50": [], "cpu_p99": []} for b in args.blocks}
+        b: {"wall_p50": [], "wall_p99": [], "cpu_p50": [], "cpu_p99": [], "kernel_p50": []}
+        for b in args.blocks}
     for _, b in order(args.blocks, args.rounds):
         w, c = run_block(b, ctls, states, args.hz, args.lead / 1e3)
+        if b == "paced + prewarm":  # one prewarm decision per tick: keep the timed ones
+            del KERNEL_NS[::2]
+        if len(KERNEL_NS) == len(w):
+            res[b]["kernel_p50"].append(float(np.percentile(KERNEL_NS, 50)) / 1e3)
         for name, x in (("wall", w), ("cpu", c)):
             res[b][f"{name}_p50"].append(float(np.percentile(x, 50)))
             res[b][f"{name}_p99"].append(float(np.percentile(x, 99)))
@@ -134,15 +164,18 @@ def main(argv: list[str] | None = None) -> dict:
           f"{args.hz:g} Hz, lead {args.lead:g} ms; µs, median [min–max] over the rounds; "
           f"checkpoint {'stand-in (untrained, output scaled)' if tmp else ckpt}. "
           f"Machine: {load}.\n")
-    print("| block | wall p50 | wall p99 | CPU p50 | CPU p99 | p50 × hot (wall / CPU) |")
-    print("|---|---:|---:|---:|---:|---:|")
+    split = all(v["kernel_p50"] for v in res.values())
+    print("| block | wall p50 | wall p99 | CPU p50 | CPU p99 | p50 × hot (wall / CPU) |"
+          + (" of the wall p50: compiled kernel p50 |" if split else ""))
+    print("|---|---:|---:|---:|---:|---:|" + ("---:|" if split else ""))
     hot = res.get("hot")
     for b, v in res.items():
         ratio = "—" if hot is None else " / ".join(
             f"{statistics.median(v[f'{t}_p50']) / statistics.median(hot[f'{t}_p50']):.2f}"
             for t in ("wall", "cpu"))
         print(f"| {b} | {stat(v['wall_p50']).fmt()} | {stat(v['wall_p99']).fmt()} | "
-              f"{stat(v['cpu_p50']).fmt()} | {stat(v['cpu_p99']).fmt()} | {ratio} |")
+              f"{stat(v['cpu_p50']).fmt()} | {stat(v['cpu_p99']).fmt()} | {ratio} |"
+              + (f" {stat(v['kernel_p50']).fmt()} |" if split else ""))
     out = {"args": {k: str(v) for k, v in vars(args).items()}, "load": load.as_dict(),
            "blocks": res}
     if args.json is not None:

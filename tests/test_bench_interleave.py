@@ -6,7 +6,7 @@ from __future__ import annotations
 import itertools
 
 import pytest
-from test_bench_studies import load
+from test_bench_studies import ROOT, load
 
 iv = load("_interleave")
 
@@ -56,3 +56,35 @@ def test_ratio_uses_only_the_rounds_both_cells_ran():
 def test_load_line_names_the_cores():
     load_ = iv.Load().stop()
     assert f"on {load_.cores} cores" in str(load_) and len(load_.as_dict()["after"]) == 3
+
+
+def test_the_interleaved_benches_keep_their_command_lines():
+    qp = load("qp").make_parser()
+    a = qp.parse_args(["--small", "--full", "--repeats", "7", "--peer-repeats", "2",
+                       "--peers", "native", "moreau", "--sizes", "64"])
+    assert (a.repeats, a.peer_repeats, a.peers, a.sizes) == (7, 2, ["native", "moreau"], [64])
+    assert qp.parse_args(["--rounds", "3"]).repeats == 3
+    env = load("env").make_parser()
+    assert env.parse_args([]).locomotion == ["ideal", "go1"]
+    b = env.parse_args(["--sizes", "1024", "--threads", "1", "--no-vmas", "--min-time", "3",
+                        "--locomotion", "go1"])
+    assert (b.sizes, b.threads, b.no_vmas, b.locomotion) == ([1024], [1], True, ["go1"])
+    paced = load("deploy_paced").parser().parse_args([])
+    assert (paced.hz, paced.backend, paced.blocks[:2]) == (10.0, "numpy", ["hot", "paced"])
+    assert load("train").parser().parse_args([]).steps == 50_000
+
+
+def test_train_bench_reads_the_time_to_success_of_a_record(tmp_path):
+    train = load("train")
+    got = train.time_to_success(ROOT / "results" / "blct" / "left", 0.98)
+    assert got["steps"] == 245760.0 and got["wall_s_recorded"] is None  # no timing.csv there
+    (tmp_path / "metrics.csv").write_text("iteration,steps,val/success_rate\n1,10,\n"
+                                          "2,20,0.5\n3,30,0.99\n")
+    (tmp_path / "timing.csv").write_text("iteration,steps,wall_time_s\n1,10,1.0\n2,20,2.5\n"
+                                         "3,30,3.25\n")
+    got = train.time_to_success(tmp_path, 0.98)
+    assert (got["steps"], got["iteration"], got["wall_s_recorded"]) == (30.0, 3.0, 3.25)
+    # iterations 1 (warm-up) and 3 (after the validation at 2) left out: iteration 2's 1.5 s
+    timing = train.read_metrics(tmp_path / "timing.csv")
+    assert train.iteration_time(timing, eval_every=2) == 1.5
+
