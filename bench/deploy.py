@@ -18,8 +18,9 @@ interleaved per repeat so that load on the machine hits all of them alike. Each 
 runs *with cold caches* (8 MiB written between two decisions, untimed: onboard at 10 Hz
 other work runs between decisions, and a hot loop measures a warm L1/L2), and *paced*:
 ``--paced-decisions`` decisions on a ``--paced`` Hz clock (10 Hz, the paper's rate), the
-process asleep in between, as onboard (one run; on a shared machine the other processes
-take the core meanwhile). Wall time
+process asleep in between, as onboard (one run, in two blocks per path, the paths
+interleaved A B …, … B A; on a shared machine the other processes take the core
+meanwhile; ``bench/deploy_paced.py`` has the paced decision against a hot loop). Wall time
 (``perf_counter_ns``) and CPU time of the thread (``thread_time_ns``) per decision;
 percentiles per repeat, then the median over ``--repeats`` repeats.
 
@@ -150,11 +151,13 @@ def bench_checkpoint(ckpt: Path, instances: int, steps: int, repeats: int,
 
     if paced_hz > 0:  # decisions on a clock, the process asleep in between (onboard)
         picks = np.linspace(0, len(r["state"]) - 1, paced_n).astype(int)
+        halves = (picks[0::2], picks[1::2])  # two blocks per path: A B …, … B A
         period = 1.0 / paced_hz
-        for n in names:
-            w, c = [], []
+        pw = {n: [] for n in names}
+        pc = {n: [] for n in names}
+        for half, n in order(names, 2):
             tick = time.perf_counter()
-            for i in picks:
+            for i in halves[half]:
                 k = int(r["index"][i])
                 args = (r["state"][i], r["velocity"][i], r["last_cmd"][i])
                 tick += period
@@ -162,10 +165,11 @@ def bench_checkpoint(ckpt: Path, instances: int, steps: int, repeats: int,
                 t0, c0 = time.perf_counter_ns(), time.thread_time_ns()
                 per_map[k][n](*args)
                 c1, t1 = time.thread_time_ns(), time.perf_counter_ns()
-                w.append(t1 - t0)
-                c.append(c1 - c0)
+                pw[n].append(t1 - t0)
+                pc[n].append(c1 - c0)
+        for n in names:
             key = f"{n} (paced {paced_hz:g} Hz)"
-            wall[key], cpu[key] = [np.array(w) / 1e3], [np.array(c) / 1e3]
+            wall[key], cpu[key] = [np.array(pw[n]) / 1e3], [np.array(pc[n]) / 1e3]
 
     def stats(runs):
         per = [{"p50": float(np.percentile(x, 50)), "p99": float(np.percentile(x, 99)),
@@ -206,7 +210,8 @@ def markdown(results: list[dict], meta: dict) -> str:
              f"{meta['repeats']} repeats, the paths interleaved (A B …, … B A), median over "
              "repeats of each percentile. Wall time and the thread's CPU time per decision; "
              "× training = ratio of the medians of the repeats' p50 to the training-time "
-             "path's (same repeats; the paced rows: one run each, see bench/deploy_paced.py). "
+             "path's (same repeats; the paced rows: one run each, in two blocks per path "
+             "interleaved A B …, … B A; see also bench/deploy_paced.py). "
              f"Machine: {meta.get('load', '?')}. Regenerate: `" + meta["command"] + "`.", ""]
     for res in results:
         lines += [f"## {res['world']} — actor {res['hidden']}, {res['decisions']} states "
