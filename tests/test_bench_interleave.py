@@ -4,11 +4,24 @@ over shared rounds. A fake clock, no timing."""
 from __future__ import annotations
 
 import itertools
+import os
 
 import pytest
-from test_bench_studies import ROOT, load
+from test_bench_studies import ROOT
+from test_bench_studies import load as _load
 
-iv = load("_interleave")
+iv = _load("_interleave")
+
+
+def load(name: str):
+    """The bench script as a module, the environment left as it was: the scripts set
+    ``OMP_NUM_THREADS``/``NUMBA_NUM_THREADS``… at import, which numba re-reads later."""
+    saved = dict(os.environ)
+    try:
+        return _load(name)
+    finally:
+        os.environ.clear()
+        os.environ.update(saved)
 
 
 def test_two_cells_run_a_b_b_a():
