@@ -164,7 +164,8 @@ def test_the_stopping_barrier_caps_each_row_at_its_stopping_speed():
     x = hb * on.dt / alpha
     half = 0.5 * a * on.dt  # a: the cap's deceleration
     f = torch.sqrt(half ** 2 + 2 * a * x.clamp_min(0)) - half
-    want = torch.where(binding & (x > 0), torch.minimum(hb, f), hb)
+    want = torch.where(binding & (x > 0), torch.minimum(hb, f),
+                       torch.where(binding, hb.clamp_min(-a * on.dt), hb))
     torch.testing.assert_close(got["h"][:, V:], want, rtol=1e-12, atol=1e-12)
     assert bool((want < hb - 0.05).any())  # the cap binds on some rows far from walls
     assert bool((want == hb)[binding & (x > 0) & (x < 0.07)].all())  # near walls: the rate α
@@ -180,9 +181,11 @@ def test_the_stopping_barrier_caps_each_row_at_its_stopping_speed():
 
 
 def _row_cap(x, alpha, b, dt):
-    """A barrier row's allowed approach speed with the stopping cap: min(α·x/Δt, f_b(x))."""
+    """A barrier row's allowed approach speed with the stopping cap: min(α·x/Δt, f_b(x))
+    beyond the margin, max(α·x/Δt, −b·Δt) inside it (a recession demand)."""
     half = 0.5 * b * dt
-    return np.minimum(alpha * x / dt, np.sqrt(half ** 2 + 2 * b * np.maximum(x, 0)) - half)
+    out = np.minimum(alpha * x / dt, np.sqrt(half ** 2 + 2 * b * np.maximum(x, 0)) - half)
+    return np.where(x > 0, out, np.maximum(alpha * x / dt, -b * dt))
 
 
 @pytest.mark.parametrize("alpha", [0.1, 0.283, 0.5, 1.0])
@@ -206,6 +209,10 @@ def test_a_row_that_holds_holds_a_step_later_for_a_rate_limited_brake(alpha):
     assert worst(stopping_deceleration(p) / a) <= 1e-12
     if alpha < 0.9:
         assert worst(1.0) > 1e-3
+    # inside the margin a robot at rest meets the row after one step of a·Δt, anywhere
+    inside = np.linspace(-0.2, 0.0, 201)
+    assert bool((_row_cap(inside, alpha, stopping_deceleration(p), dt) >= -a * dt).all())
+    assert bool((alpha * inside / dt < -a * dt).any())  # the plain linear demand would not
 
 
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])

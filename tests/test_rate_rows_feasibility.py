@@ -149,9 +149,9 @@ def test_turning_is_the_error_term_and_relaxed_solves_stay_rare():
 @pytest.mark.parametrize("translating", [True, False])
 def test_the_stopping_barrier_stays_feasible(translating):
     """The default barrier (per-row stopping cap at half the rate limit, α = min(α, g_min)):
-    a QP feasible at t is feasible at t + 1 (measured: 0 of 1022 translating; turning, where
-    no per-row argument covers the turn, 1 of 914 relaxed); it admits more of the random
-    starts than the proportional barrier (1022 / 914 against 1024 / 698 feasible at t)."""
+    a QP feasible at t is feasible at t + 1 (measured: 0 of 1024 translating; turning, where
+    no per-row argument covers the turn, 1 of 915 relaxed); it admits more of the turning
+    team's random starts than the proportional barrier (915 against 698 feasible at t)."""
     p = _world(translating, "stopping")
     assert barrier_rate(p) == min(p.lower.alpha, *nominal_gains(p))
     out = _run(p)

@@ -231,7 +231,11 @@ def stopping_deceleration(params: SimParams) -> float:
     at a speed it can still stop from — where the proportional barrier rate ``Δt/N_max``
     (0.084 in go1_walking) lets the gap shrink by only 8 % a step. The share left over,
     ``(1 − κ)·a·Δt`` a step, absorbs what the rows do not predict (noise, turning, several
-    rows binding at once)."""
+    rows binding at once). Inside the margin (``x < 0``) the row asks for a recession of
+    ``min(α·|x|/Δt, b·Δt)``, which a robot at rest reaches in one step under the rate rows
+    (the plain ``α·|x|/Δt`` alone would ask more than ``a·Δt`` of it from 1.5 cm inside
+    the margin at α = ½, and such QPs were relaxed: 119 of 3072 steps of the free-pose
+    safety test started inside ``d_safe``)."""
     if not rate_rows_on(params) or params.lower.rate_barrier != "stopping":
         return 0.0
     share = min(params.lower.stop_share, 1.0 / (2.0 - barrier_rate(params)))
@@ -351,11 +355,15 @@ def adjust_context(context: Mapping[str, Tensor], state: Tensor, u: Tensor,
         capped = speed
         if a_brake > 0:
             capped = torch.minimum(capped, torch.sqrt(2.0 * a_brake * gap.clamp_min(0)))
+        recover = speed
         if a_stop > 0:
             half = 0.5 * a_stop * params.dt
             cap = torch.sqrt(half * half + 2.0 * a_stop * gap.clamp_min(0)) - half
             capped = torch.minimum(capped, cap)
-        hb = torch.where(gap > 0, capped, speed) + tube_rhs
+            # inside the margin, ask for no faster a recession than b·Δt: what a robot at
+            # rest reaches in one step under the rate rows, with slack (stopping_deceleration)
+            recover = speed.clamp_min(-2.0 * half)
+        hb = torch.where(gap > 0, capped, recover) + tube_rhs
     if params.lower.predict_lag and _has_lag(params):
         M, m = lag_map(state.to(G.dtype), u, params)
         hb = hb - torch.einsum("nrc,nc->nr", Gb, m)

@@ -107,6 +107,8 @@ def robust_rows_env(st, u, G, h, link_length, gain_x, gain_y, gain_w, predict, m
             if gap > 0.0:
                 root = f(math.sqrt(f(f(stop_half * stop_half) + f(f(2.0 * stop_a) * gap))))
                 speed = min(speed, f(root - f(stop_half)))
+            else:  # inside the margin: a recession of at most b·Δt
+                speed = max(speed, f(-2.0 * stop_half))
             hr = f(speed + margin)
         if predict:
             acc = 0.0
