@@ -55,6 +55,9 @@ class TeamParams:
     generators and the solvability pre-check (there under its old name
     :class:`blct.scenarios.layout.TeamGeometry`, an alias) all read it. Link length ``L``
     between the robot centres, Go1-like robot footprint, the paper's 45 x 4 in payload.
+    The robot box (``robot_length`` × ``robot_width``, centred on the robot's position,
+    along its heading) is a robot body of :data:`ROBOTS`, chosen by the ``robot`` config
+    group (``robot=go1_box``, the default, or ``robot=go1_trot``; :func:`robot_params`).
     """
 
     link_length: float = 1.10  # L, distance between the robot centres (m)
@@ -68,6 +71,10 @@ class TeamParams:
 
     def __post_init__(self) -> None:
         _positive(self, *(f.name for f in fields(self)))
+        if self.robot_length >= self.link_length:
+            raise ValueError(
+                f"TeamParams.robot_length must be < link_length ({self.link_length}), got "
+                f"{self.robot_length}: the two robots' boxes would overlap in single file")
 
     @property
     def side_by_side_width(self) -> float:
@@ -88,6 +95,46 @@ class TeamParams:
     def single_file_length(self) -> float:
         """Extent along the direction of travel in single file (``L + robot length``)."""
         return self.link_length + self.robot_length
+
+
+#: Robot bodies: the box every consumer of :class:`TeamParams` models a robot as (m), by
+#: the name of its ``robot`` config group option (``configs/dqct/robot/<name>.yaml``, which
+#: sets ``sim.team.robot_length`` / ``robot_width``; tests/test_robot_footprint.py checks the
+#: files against this table). ``go1_box``: the Go1 standing (its trunk, hips and legs,
+#: 0.276 m ahead of the trunk's origin, 0.362 m behind, ±0.150 m; the default of every
+#: result). ``go1_trot``: the swept extent of the trotting Go1 in the MuJoCo walking world,
+#: twice the p99 of its collision geoms' reach from the trunk in its heading frame (feet,
+#: legs, trunk sway), rounded up to the centimetre — reach ahead / behind / left / right
+#: p99 0.318 / 0.409 / 0.219 / 0.219 m, p95 0.292 / 0.404 / 0.201 / 0.201, max 0.365 /
+#: 0.412 / 0.266 / 0.263, over 26 points of the velocity box held 5 s each and 3 random
+#: 60 s command sequences (``bench/go1_walking_footprint.py --measure``,
+#: results/physics/go1_footprint.json; docs/physics.md). The box is centred, so its
+#: length is twice the rear reach (the rear knees), 9 cm more ahead than the feet need.
+ROBOTS: dict[str, dict[str, float]] = {
+    "go1_box": {"robot_length": 0.65, "robot_width": 0.30},
+    "go1_trot": {"robot_length": 0.82, "robot_width": 0.44},
+}
+
+
+def robot_team(robot: str, team: TeamParams | None = None) -> TeamParams:
+    """``team`` (default :class:`TeamParams`) with the robot box of body ``robot``."""
+    if robot not in ROBOTS:
+        raise ValueError(f"unknown robot {robot!r}; choose from {sorted(ROBOTS)}")
+    return dataclasses.replace(team or TeamParams(), **ROBOTS[robot])
+
+
+def robot_params(params: SimParams, robot: str) -> SimParams:
+    """``params`` with the robot box of body ``robot`` (what ``robot=<name>`` does to a
+    run's ``sim.team``; for scripts that build their parameters without Hydra)."""
+    return dataclasses.replace(params, team=robot_team(robot, params.team))
+
+
+def robot_name(team: TeamParams) -> str:
+    """The :data:`ROBOTS` name of ``team``'s robot box, or ``"custom"``."""
+    for name, box in ROBOTS.items():
+        if all(getattr(team, k) == v for k, v in box.items()):
+            return name
+    return "custom"
 
 
 #: the fewest ``walls_per_body`` the command-rate rows run with: with their small barrier

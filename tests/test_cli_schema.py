@@ -30,6 +30,7 @@ from hypothesis import strategies as st  # noqa: E402
 
 from blct import scenarios  # noqa: E402
 from blct.experiments.job import compose, prepare, unknown_command_line_keys  # noqa: E402
+from blct.config import ROBOTS  # noqa: E402
 from blct.model.locomotion import PRESETS  # noqa: E402
 from blct.run_config import ConfigError  # noqa: E402
 
@@ -86,6 +87,7 @@ def wrong_values(default: Any) -> list[Any]:
 GROUPS = {"scenario": [f"+scenario={s}" for s in scenarios.SCENARIOS],
           "lower": ["lower=qp", "lower=none"],
           "train": ["train=default", "train=smoke"],
+          "robot": [f"robot={r}" for r in ROBOTS],
           "locomotion": [f"locomotion={p}" for p in PRESETS]}
 _SCHEMAS: dict[tuple[str, ...], dict[str, Any]] = {}
 

@@ -32,7 +32,12 @@ BASE = ["+scenario=left", "train=smoke"]
 
 
 def test_sim_config_file_is_the_dataclass():
-    assert yaml.safe_load((CONF / "sim" / "default.yaml").read_text()) == SimParams().to_dict()
+    """sim/default.yaml and the default robot body (robot/go1_box.yaml, at sim.team) are
+    together every field of SimParams with its default."""
+    sim = yaml.safe_load((CONF / "sim" / "default.yaml").read_text())
+    sim["team"].update(yaml.safe_load((CONF / "robot" / "go1_box.yaml").read_text()))
+    assert sim == SimParams().to_dict()
+    assert compose([*BASE, "locomotion=ideal"])["sim"] == SimParams().to_dict()
 
 
 @pytest.mark.parametrize("name", sorted(LOWER_CONFIGS))

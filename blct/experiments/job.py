@@ -67,7 +67,7 @@ def unknown_command_line_keys(argv: Iterable[str]) -> str | None:
     own keys and flags are left to Hydra and :func:`validate`.
     """
     items = [a for a in argv if "=" in a and not a.startswith("-")]
-    groups = ("scenario", "lower", "train", "sim", "locomotion")
+    groups = ("scenario", "lower", "train", "sim", "robot", "locomotion")
     selections = [a for a in items if a.split("=", 1)[0].lstrip("+") in groups]
     try:
         cfg: Any = compose(selections)

@@ -3,11 +3,13 @@
 #   python examples/dqct.py +scenario=left lower.gradient=implicit
 #   python examples/dqct.py +scenario=left lower=none            # plain-RL baseline
 #   python examples/dqct.py +scenario=left lower=nls             # NLS lower level (theseus extra)
+#   python examples/dqct.py +scenario=left robot=go1_trot        # the trotting Go1's footprint
 #   python examples/dqct.py +scenario=left mode=eval checkpoint=runs/.../checkpoints/best.pt
 defaults:
   - lower: qp
   - train: default
   - sim: default
+  - robot: go1_box     # the robot body (sim.team.robot_length / robot_width): go1_box | go1_trot
   - locomotion: go1    # the training world (domain-randomised Go1 tracking); ideal: exact
   - _self_
 

@@ -1,6 +1,8 @@
-# blct.config.SimParams, every field (tests/test_run_config.py checks this file against the
-# dataclass; regenerate it from SimParams().to_dict()). Override any of them on the command
-# line, e.g. sim.reward.progress=5 sim.locomotion.tau=[0.3,0.3,0.3] (no + needed). The
+# blct.config.SimParams, every field but the robot box (tests/test_run_config.py checks this
+# file against the dataclass; regenerate it from SimParams().to_dict()). The robot box,
+# sim.team.robot_length / robot_width, is the config group configs/dqct/robot (robot=go1_box,
+# the default; robot=go1_trot the trotting Go1's swept extent). Override any field on the
+# command line, e.g. sim.reward.progress=5 sim.locomotion.tau=[0.3,0.3,0.3] (no + needed). The
 # locomotion model's presets are the config group configs/dqct/locomotion (locomotion=go1,
 # the default); sim.locomotion below is the ideal one. The plain tracking model
 # (sim.tracking_tau, sim.tracking_noise) goes with locomotion=ideal.
@@ -16,8 +18,6 @@ team:
   link_length: 1.1
   payload_length: 1.143
   payload_width: 0.102
-  robot_length: 0.65
-  robot_width: 0.3
   vx_max: 0.8
   vy_max: 0.4
   omega_max: 1.0
