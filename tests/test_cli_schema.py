@@ -29,8 +29,8 @@ from hypothesis import given  # noqa: E402
 from hypothesis import strategies as st  # noqa: E402
 
 from blct import scenarios  # noqa: E402
-from blct.experiments.job import compose, prepare, unknown_command_line_keys  # noqa: E402
 from blct.config import ROBOTS  # noqa: E402
+from blct.experiments.job import compose, prepare, unknown_command_line_keys  # noqa: E402
 from blct.model.locomotion import PRESETS  # noqa: E402
 from blct.run_config import ConfigError  # noqa: E402
 

@@ -49,14 +49,16 @@ __all__ = ["METHODS", "LEARNED", "method_factory", "make_planner", "run_planner"
 
 def method_factory(method: str, scenario: str, layouts: Sequence[scenarios.Layout],
                    checkpoint: str | Path | None = None, onboard: bool = False,
-                   lower_world: Any | None = None
+                   lower_world: Any | None = None, params: SimParams | None = None
                    ) -> tuple[Callable[[], Controller], dict[str, Any]]:
     """``(make_controller, info)`` of ``method`` on ``layouts`` (see the module docstring).
 
     Learned methods need ``checkpoint`` (a ``.pt`` of the right mode and scenario);
     ``onboard`` runs them through :mod:`blct.controller` instead of the PPO policy,
     its robust lower level predicting ``lower_world``'s lag (a locomotion preset; default
-    the checkpoint's own world; ``info["lower_world"]``). Planners ignore ``lower_world``."""
+    the checkpoint's own world; ``info["lower_world"]``). Planners ignore ``lower_world``;
+    they plan and track with ``params`` (default ``SimParams()``: e.g. another robot body,
+    :func:`blct.config.robot_params`), learned methods with their checkpoint's own."""
     if lower_world is not None and not onboard:
         raise ValueError("lower_world is the onboard controller's (onboard=True); the PPO "
                          "policy's rows come from the simulator's world")
@@ -64,6 +66,8 @@ def method_factory(method: str, scenario: str, layouts: Sequence[scenarios.Layou
 
     if method not in METHODS:
         raise ValueError(f"unknown method {method!r}; choose from {METHODS}")
+    if params is not None and method in LEARNED:
+        raise ValueError(f"{method} runs with its checkpoint's parameters, not params=")
     if method in LEARNED:
         if checkpoint is None:
             raise ValueError(f"{method} needs a checkpoint")
@@ -81,9 +85,9 @@ def method_factory(method: str, scenario: str, layouts: Sequence[scenarios.Layou
         if lower_world is not None:
             info["lower_world"] = lower_world
         return (lambda: controller), info
-    planner = make_planner(method)
+    planner = make_planner(method, params)
     planner.plan(layouts[0])  # untimed warm-up
-    planned = PlannedController(planner, list(layouts))
+    planned = PlannedController(planner, list(layouts), params)
 
     def make() -> Controller:
         planned.tracker.reset()

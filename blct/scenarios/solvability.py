@@ -32,9 +32,12 @@ team's extent across the corridor stays below ``max(L sin t + 0.30, 1.143) <= 1.
 
 from __future__ import annotations
 
+from typing import Any
+
 from blct.scenarios.layout import TEAM, TeamGeometry
 
-__all__ = ["MARGIN", "ladder_length", "corner_passable", "check_straight", "check_turn"]
+__all__ = ["MARGIN", "ladder_length", "corner_passable", "check_straight", "check_turn",
+           "precheck"]
 
 #: Clearance required on each side of the team (m).
 MARGIN = 0.05
@@ -85,3 +88,18 @@ def check_turn(w1: float, w2: float, team: TeamGeometry = TEAM) -> tuple[bool, s
             side,
         )
     return True, "ok", side
+
+
+def precheck(layout: Any, team: TeamGeometry = TEAM) -> tuple[bool, str, bool]:
+    """The pre-check of a stored map ``layout`` for ``team`` (e.g. another robot body,
+    :func:`blct.config.robot_team`): ``(solvable, reason, side_by_side)``. The maps were
+    generated and tagged for the default :data:`TEAM`; this asks the same rule again for
+    another footprint without regenerating them (forward: :func:`check_straight` on its
+    widths; left / right: :func:`check_turn`)."""
+    scenario = layout.scenario or layout.params.get("scenario", "")
+    if scenario == "forward":
+        return check_straight(tuple(layout.widths), team)
+    if scenario in ("left", "right"):
+        w1, w2 = layout.widths
+        return check_turn(w1, w2, team)
+    raise ValueError(f"no pre-check for scenario {scenario!r}")

@@ -85,7 +85,7 @@ def swept_extent(world: WalkingWorld, commands: np.ndarray, dt: float = 0.1,
     geoms = collision_geoms(world, robot)
     ticks = max(1, round(dt / world.control_dt))
     cmds = np.zeros((len(world.handles), 3))
-    out = []
+    out: list[np.ndarray] = []
     for c in np.asarray(commands, dtype=float):
         cmds[robot] = c
         for _ in range(ticks):
