@@ -11,7 +11,7 @@ world (exact tracking; the simulator's collision test is the body's box):
 * ``box_plan_in_trot``: A*'s go1_box plans tracked and judged with the go1_trot box —
   what planning with today's box does to a robot that sweeps the trot's extent.
 
-    nice .venv/bin/python bench/robot_footprint_astar.py   # ≈ 2-4 min
+    nice .venv/bin/python bench/robot_footprint_astar.py   # ≈ 1-2 min
 """
 
 from __future__ import annotations
