@@ -53,10 +53,13 @@ prediction above does not model, is never exceeded (a bound of ``a·Δt`` on the
 itself would let the team accelerate at only ``g·a``). They are 12 rows (2 robots × 3
 axes × 2 signs) with the normals of the 12 own-frame box rows, so they are written as a
 tightening of those rows' ``h`` (the intersection of two parallel half-spaces is the
-tighter one): a context keeps its shape. With them the barrier rate is capped at a
-braking team's per-step share (:func:`barrier_rate`, :func:`brake_rate`), so that the
-brake stays feasible (recursive feasibility: docs/design.md §7, "Command-rate rows and
-the braking barrier"); they need ``walls_per_body`` ≥ 6 (:data:`blct.config.RATE_ROWS_WALLS`).
+tighter one): a context keeps its shape. With them the barrier rows are made
+braking-aware (``lower.rate_barrier``): by default every row's approach speed is capped at
+the speed from which a brake at part of the rate limit stops before the margin
+(:func:`stopping_deceleration`); ``"proportional"`` caps the barrier rate at a braking
+team's per-step share instead (:func:`barrier_rate`, :func:`brake_rate`). Recursive
+feasibility: docs/design.md §7, "Command-rate rows and the braking barrier"; they need
+``walls_per_body`` ≥ 6 (:data:`blct.config.RATE_ROWS_WALLS`).
 An axis without a limit (every axis of the ideal world, unless given) gets no row. The
 compiled twin is :func:`blct.lower.robust_kernels.rate_rows_env`, which the onboard
 controller and the simulator's compiled path call (bit for bit this module's
