@@ -5,21 +5,18 @@ stand-in here: what is checked is the command's own behaviour."""
 
 from __future__ import annotations
 
-import importlib.util
 from pathlib import Path
 
 import pytest
 
-ROOT = Path(__file__).resolve().parent.parent
+from tests.cli_modules import compare_cli
 
 
 @pytest.fixture
 def cli(monkeypatch, tmp_path):
     """``examples/compare.py`` as a module, run from an empty working directory, with
     :func:`blct.experiments.compare.run_comparison` recording its calls."""
-    spec = importlib.util.spec_from_file_location("compare_cli", ROOT / "examples/compare.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
+    mod = compare_cli()
     calls: list[dict] = []
 
     def run_comparison(scenario_names, methods, checkpoints, out, **kwargs):

@@ -21,22 +21,12 @@ ROOT = Path(__file__).resolve().parents[1]
 BLCT = {s: ROOT / f"runs/readme/{s}-detached/checkpoints/best.pt" for s in scenarios.SCENARIOS}
 
 
-def _compare_cli():
-    """``examples/compare.py`` as a module."""
-    import importlib.util
-
-    spec = importlib.util.spec_from_file_location("compare_cli", ROOT / "examples/compare.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
-
-
 def test_missing_mujoco_names_the_install_command(monkeypatch, capsys):
     monkeypatch.setitem(sys.modules, "mujoco", None)  # import mujoco now raises
     with pytest.raises(ImportError, match="physics") as err:
         require_mujoco()
     assert INSTALL_HINT in str(err.value)
-    assert _compare_cli().main(["--world", "mujoco_planar", "--no-gifs"]) == 2
+    assert compare_cli().main(["--world", "mujoco_planar", "--no-gifs"]) == 2
     assert INSTALL_HINT in capsys.readouterr().err
 
 
@@ -47,6 +37,7 @@ from blct.physics.evaluate import eval_json, evaluate_method  # noqa: E402
 from blct.physics.model import ActuatorParams, PlanarParams, mjcf  # noqa: E402
 from blct.physics.planar import PlanarTeam, saturate  # noqa: E402
 from blct.physics.regression import compare_worlds  # noqa: E402
+from tests.cli_modules import compare_cli  # noqa: E402
 
 
 @pytest.fixture(scope="module")
@@ -103,7 +94,7 @@ def test_bad_input_is_refused():
 
 
 def test_compare_cli_planar_world(tmp_path, capsys):
-    cli = _compare_cli()
+    cli = compare_cli()
     assert cli.main(["--world", "mujoco_planar", "--actuators", "stiff"]) == 2
     assert "unknown --actuators" in capsys.readouterr().err
     with pytest.raises(SystemExit):

@@ -26,6 +26,7 @@ from blct.model.geometry import box_corners
 from blct.run_config import ConfigError, RunConfig, validate
 from blct.scenarios.solvability import precheck
 from blct.sim.simulator import DQCTSim
+from tests.shapely_oracle import overlap_and_distance
 
 shapely = pytest.importorskip("shapely")
 
@@ -174,12 +175,7 @@ def _shapely(states: np.ndarray, idx: np.ndarray, pool, robots: np.ndarray):
     bodies = np.concatenate([box_corners(pay).numpy()[:, None], robots], 1)  # (S, 3, 4, 2)
     walls = box_corners(pool.walls.double()[torch.as_tensor(idx)]).numpy()
     mask = pool.wall_mask[torch.as_tensor(idx)].numpy()
-    bp = shapely.polygons(bodies)[:, :, None]
-    wp = shapely.polygons(walls)[:, None, :]
-    area = np.where(mask[:, None], shapely.area(shapely.intersection(bp, wp)), 0.0)
-    dist = np.where(mask[:, None], shapely.distance(bp, wp), np.inf)
-    S = len(states)
-    return (area > 1e-12).reshape(S, -1).any(-1), dist.reshape(S, -1).min(-1)
+    return overlap_and_distance(shapely.polygons(bodies), shapely.polygons(walls), mask)
 
 
 @pytest.mark.parametrize("scenario", ["left", "forward"])

@@ -49,6 +49,7 @@ from blct.model.geometry import (
 )
 from blct.model.kinematics import integrate, saturate, team_boxes
 from blct.scenarios.geodesic import UNREACHABLE
+from tests.shapely_oracle import overlap_and_distance
 
 PARAMS = SimParams()
 KINDS = ("edge", "corner", "uniform", "start")
@@ -231,12 +232,7 @@ def shapely_clearance(states: np.ndarray, index: np.ndarray, pool):
     boxes = box_corners(team_boxes(st, PARAMS.team)).numpy()  # (S, 3, 4, 2)
     walls = box_corners(pool.walls.double()[torch.as_tensor(index)]).numpy()
     mask = pool.wall_mask[torch.as_tensor(index)].numpy()
-    bp = shapely.polygons(boxes)[:, :, None]
-    wp = shapely.polygons(walls)[:, None, :]
-    area = np.where(mask[:, None], shapely.area(shapely.intersection(bp, wp)), 0.0)
-    dist = np.where(mask[:, None], shapely.distance(bp, wp), np.inf)
-    S = len(states)
-    return (area > 1e-12).reshape(S, -1).any(-1), dist.reshape(S, -1).min(-1)
+    return overlap_and_distance(shapely.polygons(boxes), shapely.polygons(walls), mask)
 
 
 # ---------------------------------------------------------------------- commands

@@ -34,6 +34,7 @@ from blct.model.locomotion import preset
 from blct.model.rays import cast_rays
 from blct.scenarios import SCENARIOS
 from blct.sim.simulator import DQCTSim
+from tests.shapely_oracle import overlap_and_distance
 
 L = SimParams().team.link_length
 
@@ -66,13 +67,7 @@ def _shapely_check(states: np.ndarray, index: np.ndarray, sim: DQCTSim):
     boxes = team_boxes(st, sim.params.team).numpy()  # (S, 3, 5)
     walls = sim.pool.walls[torch.as_tensor(index)].double().numpy()  # (S, W, 5)
     mask = sim.pool.wall_mask[torch.as_tensor(index)].numpy()
-    bp = _polygons(boxes)[:, :, None]  # (S, 3, 1)
-    wp = _polygons(walls)[:, None, :]  # (S, 1, W)
-    area = shapely.area(shapely.intersection(bp, wp))  # (S, 3, W)
-    dist = shapely.distance(bp, wp)
-    area = np.where(mask[:, None, :], area, 0.0)
-    dist = np.where(mask[:, None, :], dist, np.inf)
-    return (area > 1e-12).reshape(len(states), -1).any(-1), dist.reshape(len(states), -1).min(-1)
+    return overlap_and_distance(_polygons(boxes), _polygons(walls), mask)
 
 
 # ---------------------------------------------------------------------- (a) rigid link

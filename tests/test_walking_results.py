@@ -9,7 +9,6 @@ import dataclasses
 import importlib.util
 import json
 import math
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -29,8 +28,8 @@ from blct.physics.walking.episodes import (  # noqa: E402
     walk,
 )
 from blct.physics.walking.team import WalkingTeam  # noqa: E402
+from tests.cli_modules import compare_cli
 
-ROOT = Path(__file__).resolve().parents[1]
 #: one wall along x, its near face at y = 0.40; the team starts side by side facing +x
 WALL = np.array([[0.0, 0.45, 0.0, 2.5, 0.05]])
 START = np.array([0.0, 0.0, 0.0, 0.0, 0.0])
@@ -278,13 +277,6 @@ def _fake_walk(seen: list):
     return walk_instance
 
 
-def _compare_cli():
-    spec = importlib.util.spec_from_file_location("compare_cli", ROOT / "examples/compare.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
-
-
 def test_walking_table_on_the_hard_split(tmp_path, monkeypatch):
     """``--world mujoco_walking --splits hard`` walks the hard test set into ``<out>/hard``
     and says so in every file; the margins are in the md, csv and tex."""
@@ -293,7 +285,7 @@ def test_walking_table_on_the_hard_split(tmp_path, monkeypatch):
     seen: list = []
     monkeypatch.setattr(table, "walk_instance", _fake_walk(seen))
     out = tmp_path / "walk"
-    assert _compare_cli().main(["--world", "mujoco_walking", "--scenarios", "left",
+    assert compare_cli().main(["--world", "mujoco_walking", "--scenarios", "left",
                                 "--methods", "astar", "--instances", "2", "--splits", "hard",
                                 "--no-gifs", "--out", str(out)]) == 0
     hard = scenarios.test_set("left", split="hard")
@@ -319,7 +311,7 @@ def test_walking_split_bad_values_are_refused(tmp_path, capsys):
     from blct.physics.walking.table import run_walking_comparison
 
     with pytest.raises(SystemExit):
-        _compare_cli().main(["--world", "mujoco_walking", "--splits", "medium",
+        compare_cli().main(["--world", "mujoco_walking", "--splits", "medium",
                              "--out", str(tmp_path / "x")])
     assert "invalid choice: 'medium'" in capsys.readouterr().err
     with pytest.raises(ValueError, match="unknown split 'medium'"):
