@@ -61,6 +61,13 @@ def mlp(sizes: Sequence[int], activation: type[nn.Module] = nn.Tanh, out_gain: f
     return nn.Sequential(*layers)
 
 
+def check_aux_dim(aux_dim: int) -> None:
+    """Refuse an ``aux_dim`` (auxiliary variables of the lower level) that is not a
+    non-negative integer; shared by every upper level, as :func:`check_lower`."""
+    if isinstance(aux_dim, bool) or not isinstance(aux_dim, int) or aux_dim < 0:
+        raise ValueError(f"aux_dim must be a non-negative integer, got {aux_dim!r}")
+
+
 def check_lower(gradient: str, lower: Builder | None, layer: LowerLevel | None) -> LowerLevel:
     """Validate a gradient mode against its lower level; returns the layer to use (default
     ``QPLayer("native", "implicit")``). Shared by every upper level (PPO's policy, SAC's
@@ -152,8 +159,7 @@ class BilevelPolicy(nn.Module):
         aux_dim: int = 0,
     ) -> None:
         super().__init__()
-        if isinstance(aux_dim, bool) or not isinstance(aux_dim, int) or aux_dim < 0:
-            raise ValueError(f"aux_dim must be a non-negative integer, got {aux_dim!r}")
+        check_aux_dim(aux_dim)
         layer = check_lower(gradient, lower, layer)
         self.gradient = gradient
         self.lower = lower

@@ -39,6 +39,7 @@ from bilevel.rl.policy import (
     Builder,
     Context,
     PolicyGradient,
+    check_aux_dim,
     check_lower,
     mlp,
     project_action,
@@ -91,8 +92,7 @@ class BilevelActor(nn.Module):
         super().__init__()
         if not hidden:
             raise ValueError("hidden must name at least one hidden layer")
-        if isinstance(aux_dim, bool) or not isinstance(aux_dim, int) or aux_dim < 0:
-            raise ValueError(f"aux_dim must be a non-negative integer, got {aux_dim!r}")
+        check_aux_dim(aux_dim)
         self.layer = check_lower(gradient, lower, layer)
         self.gradient, self.lower = gradient, lower
         self.obs_dim, self.act_dim, self.aux_dim = obs_dim, act_dim, aux_dim
